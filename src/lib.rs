@@ -1,0 +1,12 @@
+//! surgscene: per-frame surgical scene understanding (caption + tool–tissue interaction graph)
+//! with the multi-task model of Seenivasan et al., in candle.
+//!
+//! Layout follows the data flow: `data` (datasets, synthetic scenes) → `model` (extractor,
+//! caption head, graph head, MTL wrapper) → `eval` (metrics); `weights` (native format and
+//! import of the authors' PyTorch files); `train`; `engine` (inference worker) → `server`;
+//! `protocol` holds the wire types; `cli` one file per subcommand.
+
+pub mod cli;
+pub mod labels;
+pub mod model;
+pub mod protocol;
