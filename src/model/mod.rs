@@ -2,3 +2,4 @@
 //! interaction-graph head (SPEC §0–§5).
 
 pub mod config;
+pub mod error;

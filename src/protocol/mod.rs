@@ -63,3 +63,17 @@ pub struct ModelRef {
     /// SHA-256 (hex, first 16 chars) of `model.safetensors`.
     pub weights_hash: String,
 }
+
+/// What `GET /v1/model` and the WebSocket `ready` message say about the loaded model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelInfo {
+    pub name: String,
+    /// `crop` or `frame`.
+    pub variant: String,
+    pub node_classes: Vec<String>,
+    pub interactions: Vec<String>,
+    pub vocab_size: usize,
+    pub weights_hash: String,
+    /// Boxes beyond this many still enter the graph, but not the caption (SPEC §9.37).
+    pub caption_regions: usize,
+}
