@@ -1,5 +1,9 @@
 //! The multi-task model: a shared feature extractor feeding a caption head and an
 //! interaction-graph head (SPEC §0–§5).
 
+pub mod cbs;
 pub mod config;
 pub mod error;
+pub mod extractor;
+pub mod graph;
+pub mod validate;

@@ -1,0 +1,112 @@
+//! The shared feature extractor: one 512-d (8 × base width) vector per box, from either the
+//! paper's per-crop CIFAR ResNet18 (`crop`) or one ImageNet ResNet18 pass over the frame
+//! followed by RoIAlign (`frame`). Both heads consume its output.
+
+pub mod cifar_resnet;
+pub mod conv_bn;
+pub mod imagenet_resnet;
+pub mod resize;
+pub mod roi_align;
+
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::VarBuilder;
+use image::RgbImage;
+
+use crate::model::config::{ExtractorConfig, Variant};
+
+pub enum Extractor {
+    Crop { net: cifar_resnet::CifarResNet18, crop_size: usize },
+    Frame { net: imagenet_resnet::ImageNetResNet18, cfg: ExtractorConfig },
+}
+
+/// An image as a `[1, 3, H, W]` f32 tensor in [0, 1] (RGB, no normalisation: SPEC §9.11).
+pub fn image_tensor(rgb: &[u8], w: usize, h: usize, device: &Device) -> Result<Tensor> {
+    Tensor::from_slice(rgb, (h, w, 3), device)?
+        .to_dtype(DType::F32)?
+        .affine(1.0 / 255.0, 0.0)?
+        .permute((2, 0, 1))?
+        .unsqueeze(0)
+}
+
+impl Extractor {
+    /// `vb` at prefix `feature_extractor`.
+    pub fn new(variant: Variant, cfg: &ExtractorConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(match variant {
+            Variant::Crop => {
+                Extractor::Crop { net: cifar_resnet::CifarResNet18::new(cfg.base_width, cfg.cbs, vb)?, crop_size: cfg.crop_size }
+            }
+            Variant::Frame => Extractor::Frame { net: imagenet_resnet::ImageNetResNet18::new(cfg.base_width, vb)?, cfg: cfg.clone() },
+        })
+    }
+
+    /// Fold BatchNorm into the convs for inference.
+    pub fn fold_batchnorm(&mut self) -> Result<()> {
+        for u in self.units_mut() {
+            u.fold()?;
+        }
+        Ok(())
+    }
+
+    pub fn unfold_batchnorm(&mut self) {
+        for u in self.units_mut() {
+            u.unfold();
+        }
+    }
+
+    pub fn units_mut(&mut self) -> Vec<&mut conv_bn::ConvBn> {
+        match self {
+            Extractor::Crop { net, .. } => net.units_mut(),
+            Extractor::Frame { net, .. } => net.units_mut(),
+        }
+    }
+
+    /// The network input for one frame: the crop batch `[N, 3, S, S]` (crop variant) or the
+    /// resized frame `[1, 3, h, w]` (frame variant). Separate from `features` so the
+    /// preprocessing can be timed and cached on its own.
+    pub fn preprocess(&self, image: &RgbImage, boxes: &[[i64; 4]], device: &Device) -> Result<Tensor> {
+        match self {
+            Extractor::Crop { crop_size, .. } => {
+                let s = *crop_size;
+                let mut all = Vec::with_capacity(boxes.len() * s * s * 3);
+                for b in boxes {
+                    all.extend(resize::crop_resize(image, *b, s));
+                }
+                Tensor::from_vec(all, (boxes.len(), s, s, 3), device)?
+                    .to_dtype(DType::F32)?
+                    .affine(1.0 / 255.0, 0.0)?
+                    .permute((0, 3, 1, 2))?
+                    .contiguous()
+            }
+            Extractor::Frame { cfg, .. } => {
+                let (w, h) = image.dimensions();
+                let [fw, fh] = cfg.frame_size;
+                let resized = resize::resize_linear_u8(image.as_raw(), w as usize, h as usize, fw, fh);
+                image_tensor(&resized, fw, fh, device)
+            }
+        }
+    }
+
+    /// Per-box features `[N, F]` from the preprocessed input of one frame. `frame_wh` is the
+    /// original frame size (the frame variant maps boxes into the resized input).
+    pub fn features(&self, input: &Tensor, boxes: &[[i64; 4]], frame_wh: (u32, u32), train: bool) -> Result<Tensor> {
+        match self {
+            Extractor::Crop { net, .. } => net.forward_t(input, train),
+            Extractor::Frame { net, cfg } => {
+                let map = net.forward_t(input, train)?.squeeze(0)?;
+                let rois = frame_rois(boxes, frame_wh, cfg.frame_size);
+                roi_align::roi_features(&map, &rois, 1.0 / 32.0, cfg.roi_size, cfg.roi_sampling_ratio)
+            }
+        }
+    }
+}
+
+/// Map inclusive pixel boxes of the original frame into continuous coordinates of the
+/// resized network input: `(x1·sx, y1·sy, (x2+1)·sx, (y2+1)·sy)`.
+pub fn frame_rois(boxes: &[[i64; 4]], frame_wh: (u32, u32), input_wh: [usize; 2]) -> Vec<[f32; 4]> {
+    let sx = input_wh[0] as f32 / frame_wh.0 as f32;
+    let sy = input_wh[1] as f32 / frame_wh.1 as f32;
+    boxes
+        .iter()
+        .map(|b| [b[0] as f32 * sx, b[1] as f32 * sy, (b[2] + 1) as f32 * sx, (b[3] + 1) as f32 * sy])
+        .collect()
+}
