@@ -2,6 +2,10 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod convert;
+pub mod infer;
+pub mod init;
+
 #[derive(Debug, Parser)]
 #[command(name = "surgscene", version, about = "Surgical scene understanding: captions and tool–tissue interaction graphs per frame")]
 pub struct Cli {
@@ -10,9 +14,20 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-pub enum Command {}
+pub enum Command {
+    /// Write a randomly initialised model (reference initialisation) as a weights folder.
+    Init(init::Args),
+    /// Import the authors' PyTorch checkpoints into a native weights folder.
+    Convert(convert::Args),
+    /// Run the model on one frame and print its report.
+    Infer(infer::Args),
+}
 
 /// Run a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Init(a) => init::run(a),
+        Command::Convert(a) => convert::run(a),
+        Command::Infer(a) => infer::run(a),
+    }
 }

@@ -157,3 +157,19 @@ impl ModelConfig {
         3
     }
 }
+
+impl ModelConfig {
+    /// Small widths with the paper's structure, for tests and quick experiments: ResNet base
+    /// width 8 (64-d features), d_model 64, 8 heads, d_ff 64, word vectors 16-d, readout 32.
+    pub fn tiny(variant: Variant, vocab: Vec<String>) -> Self {
+        let mut c = Self::paper(variant, vocab);
+        c.name = "surgscene-tiny".into();
+        c.extractor.base_width = 8;
+        c.extractor.frame_size = [128, 96];
+        c.caption.d_model = 64;
+        c.caption.d_ff = 64;
+        c.graph.word_dim = 16;
+        c.graph.readout_hidden = 32;
+        c
+    }
+}
