@@ -11,4 +11,5 @@ pub mod engine;
 pub mod labels;
 pub mod model;
 pub mod protocol;
+pub mod train;
 pub mod weights;
