@@ -41,3 +41,30 @@ pub fn adam(vars: Vec<Var>, lr: f64, beta1: f64, beta2: f64, eps: f64) -> Result
     use candle_nn::Optimizer;
     candle_nn::AdamW::new(vars, candle_nn::ParamsAdamW { lr, beta1, beta2, eps, weight_decay: 0.0 })
 }
+
+/// Either optimiser behind one interface for the training loop.
+pub enum Opt {
+    Adam(candle_nn::AdamW),
+    Sgd(Sgd),
+}
+
+impl Opt {
+    pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
+        use candle_nn::Optimizer;
+        match self {
+            Opt::Adam(a) => a.backward_step(loss),
+            Opt::Sgd(s) => {
+                let g = loss.backward()?;
+                s.step(&g)
+            }
+        }
+    }
+
+    pub fn set_lr(&mut self, lr: f64) {
+        use candle_nn::Optimizer;
+        match self {
+            Opt::Adam(a) => a.set_learning_rate(lr),
+            Opt::Sgd(s) => s.lr = lr,
+        }
+    }
+}
