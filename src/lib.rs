@@ -8,6 +8,7 @@
 
 pub mod cli;
 pub mod engine;
+pub mod eval;
 pub mod labels;
 pub mod model;
 pub mod protocol;

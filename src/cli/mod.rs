@@ -1,5 +1,7 @@
 //! The `surgscene` command line: one subcommand a verb, one file a subcommand.
 
+pub mod score;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -10,9 +12,14 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-pub enum Command {}
+pub enum Command {
+    /// Compute caption or interaction metrics from JSON files (SPEC §8).
+    Score(score::Args),
+}
 
 /// Run a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Score(args) => score::run(args),
+    }
 }
