@@ -98,6 +98,33 @@ fn tokenizer_matches_stanford_ptb_on_fixture_cases() {
     }
 }
 
+/// On noisy text the approximation holds except where a comma touches a hyphen or follows a
+/// period (PTB then glues tokens such as `tissue.` or `-,3,12`): those lines are skipped,
+/// every other line must match exactly, and the skipped share must stay small.
+#[test]
+fn tokenizer_matches_stanford_ptb_on_noisy_text_outside_documented_gaps() {
+    let cases = read_json("tokenize_noisy.json");
+    let cases = cases.as_array().unwrap();
+    let mut skipped = 0;
+    for case in cases {
+        let raw = case["raw"].as_str().unwrap();
+        if [".,", "-,", ",-"].iter().any(|p| raw.contains(p)) {
+            skipped += 1;
+            continue;
+        }
+        assert_eq!(
+            tokenize(raw).join(" "),
+            case["tokens"].as_str().unwrap(),
+            "tokenising {raw:?}"
+        );
+    }
+    assert!(
+        skipped * 10 < cases.len(),
+        "{skipped} of {} lines skipped",
+        cases.len()
+    );
+}
+
 #[test]
 fn fifty_single_reference_captions_match_pycocoevalcap() {
     let (refs, hyps) = load_captions(

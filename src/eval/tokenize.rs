@@ -6,13 +6,15 @@
 //! (lower-case words, commas) exactly, and on the common cases around it: sentence
 //! punctuation split off, commas/colons inside numbers kept, hyphenated words kept,
 //! abbreviations with inner dots (`e.g.`) kept, clitics (`'s`, `n't`, …) split, quotes
-//! dropped. `tests/fixtures/metrics/tokenize.json` holds the real tokenizer's output on
-//! these cases. Rarer PTB rules (abbreviation lists, currency, emoticons, …) are not
-//! reproduced.
+//! dropped, `/ % $ &` split off word edges. On 400 noisy strings
+//! (`tests/fixtures/metrics/tokenize_noisy.json`) it agrees with the real tokenizer on 396;
+//! the known gaps are commas glued to a hyphen or a period (`tissue.,x` → PTB `tissue.`).
+//! Rarer PTB rules (abbreviation lists, emoticons, URLs, …) are not reproduced.
 //!
-//! Quirk kept on purpose: with `-lowerCase` the tokenizer writes brackets as `-lrb-`,
-//! `-rrb-`, `-lsb-`, … but coco-caption's list only has the upper-case `-LRB-`, so the
-//! bracket tokens survive and are scored as words.
+//! PTB quirks kept on purpose, because they change scores:
+//! * with `-lowerCase` brackets come out as `-lrb-`, `-rrb-`, `-lsb-`, … but coco-caption's
+//!   list only has the upper-case `-LRB-`, so bracket tokens survive and count as words;
+//! * `!?`, `!!`, `%`, `$`, `&`, `/` and number-like `,3` are tokens outside the list, kept.
 
 /// coco-caption's `PUNCTUATIONS`: tokens dropped after tokenisation.
 pub const PUNCTUATIONS: [&str; 17] = [
@@ -60,8 +62,13 @@ fn tokenize_chunk(chunk: &str, out: &mut Vec<String>) {
                 out.push("``".to_string());
             }
             ',' | ':' | ';' => {
-                if c != ';' && prev_digit && next_digit {
-                    word.push(c); // 1,000 and 10:30 stay whole
+                if c != ';' && next_digit {
+                    // 1,000 and 10:30 stay whole; after a non-digit PTB starts a
+                    // number-like token ",3" / ":3" (not in the drop list, so kept).
+                    if !prev_digit {
+                        flush_word(&mut word, out);
+                    }
+                    word.push(c);
                 } else {
                     flush_word(&mut word, out);
                     out.push(c.to_string());
@@ -77,11 +84,13 @@ fn tokenize_chunk(chunk: &str, out: &mut Vec<String>) {
                 while i < chars.len() && matches!(chars[i], '.' | '?' | '!') {
                     i += 1;
                 }
-                let run: String = chars[start..i].iter().collect();
-                if run == "." && word.contains('.') {
+                let mut run: String = chars[start..i].iter().collect();
+                if run.starts_with('.') && word.contains('.') {
                     word.push('.'); // abbreviation with inner dots keeps its final dot
-                } else {
-                    flush_word(&mut word, out);
+                    run.remove(0);
+                }
+                flush_word(&mut word, out);
+                if !run.is_empty() {
                     out.push(run);
                 }
                 continue;
@@ -93,20 +102,31 @@ fn tokenize_chunk(chunk: &str, out: &mut Vec<String>) {
     flush_word(&mut word, out);
 }
 
-/// Emit the pending word, with leading/trailing quotes and clitics split off.
+/// Symbols the PTB tokenizer splits off the edges of a word (kept as tokens, except hyphens).
+const EDGE_SYMBOLS: [char; 5] = ['/', '%', '$', '&', '-'];
+
+/// Emit the pending word, with edge symbols, quotes and clitics split off.
 fn flush_word(word: &mut String, out: &mut Vec<String>) {
-    if word.is_empty() {
-        return;
-    }
     let mut w = std::mem::take(word);
-    // A leading apostrophe that does not start a clitic is an opening quote.
-    while w.starts_with('\'') && !CLITICS.contains(&w.as_str()) {
-        out.push("`".to_string());
-        w.remove(0);
+    // Leading: opening quotes (an apostrophe that does not start a clitic) and edge symbols.
+    loop {
+        if w.starts_with('\'') && !CLITICS.contains(&w.as_str()) {
+            out.push("`".to_string());
+            w.remove(0);
+        } else if let Some((sym, len)) = edge_symbol(&w, true) {
+            w.drain(..len);
+            out.push(sym);
+        } else {
+            break;
+        }
     }
+    // Trailing, collected innermost-last: edge symbols, closing quotes, clitics.
     let mut tail = Vec::new();
     loop {
-        if let Some(clitic) = CLITICS
+        if let Some((sym, len)) = edge_symbol(&w, false) {
+            w.truncate(w.len() - len);
+            tail.push(sym);
+        } else if let Some(clitic) = CLITICS
             .iter()
             .find(|c| w.len() > c.len() && w.ends_with(*c))
         {
@@ -123,6 +143,36 @@ fn flush_word(word: &mut String, out: &mut Vec<String>) {
         out.push(w);
     }
     out.extend(tail.into_iter().rev());
+}
+
+/// The symbol token at the start (or end) of `w` and its byte length, if `w` is longer
+/// than it. A hyphen run is taken whole and comes out as `-` / `--` (both dropped later);
+/// other symbols one at a time. All edge symbols are ASCII.
+fn edge_symbol(w: &str, leading: bool) -> Option<(String, usize)> {
+    let c = if leading {
+        w.chars().next()?
+    } else {
+        w.chars().next_back()?
+    };
+    if !EDGE_SYMBOLS.contains(&c) {
+        return None;
+    }
+    let len = if c != '-' {
+        1
+    } else if leading {
+        w.bytes().take_while(|&b| b == b'-').count()
+    } else {
+        w.bytes().rev().take_while(|&b| b == b'-').count()
+    };
+    if len == w.len() {
+        return None;
+    }
+    let token = if c == '-' && len > 1 {
+        "--".to_string()
+    } else {
+        c.to_string()
+    };
+    Some((token, len))
 }
 
 fn bracket_token(c: char) -> &'static str {

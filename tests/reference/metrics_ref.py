@@ -168,9 +168,34 @@ def tokenizer_cases():
         "\"quoted\" and 'single' quotes",
         "what?! now!!",
         "tissue,tissue , tissue",
+        "needle/ 12% $3 & clip-- -bipolar driver- don't$ it's%",
+        "stapler,3,it's e.g.? 12,000,3:30 :3",
     ]
     res = PTBTokenizer().tokenize({str(i): [{"caption": c}] for i, c in enumerate(raw)})
     write("tokenize.json", [{"raw": c, "tokens": res[str(i)][0]} for i, c in enumerate(raw)])
+
+    # Noisy strings (random capitals, punctuation, symbols, comma-glued words) to measure how
+    # far the Rust approximation of the PTB tokenizer holds.
+    rng = random.Random(1)
+    words = ("bipolar forceps large needle driver is are grasping tissue looping cutting suction "
+             "stapler clip applier idle 3 12 e.g. it's don't probe's").split()
+    punct = [",", ".", ";", ":", "!", "?", "(", ")", "-", "--", "...", "'", '"', "`", "[", "]", "!?",
+             "/", "&", "%", "$"]
+    lines = []
+    for _ in range(400):
+        toks = []
+        for _ in range(rng.randint(1, 10)):
+            w = rng.choice(words)
+            if rng.random() < 0.3:
+                w = w.capitalize()
+            if rng.random() < 0.25:
+                w = w + rng.choice(punct)
+            if rng.random() < 0.1:
+                w = rng.choice(punct) + w
+            toks.append(w)
+        lines.append(" ".join(toks) if rng.random() < 0.8 else ",".join(toks))
+    res = PTBTokenizer().tokenize({str(i): [{"caption": c}] for i, c in enumerate(lines)})
+    write("tokenize_noisy.json", [{"raw": c, "tokens": res[str(i)][0]} for i, c in enumerate(lines)])
 
 
 def softmax(logits):
