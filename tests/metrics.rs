@@ -413,6 +413,7 @@ fn cli_scores_caption_files() {
         fixture("captions_multi_hyps.json").to_str().unwrap(),
     ]);
     let v = stdout_json(&out);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("METEOR is not computed"));
     let expected = &read_json("captions_multi_expected.json")["scores"];
     let keys: Vec<&String> = v.as_object().unwrap().keys().collect();
     assert_eq!(keys.len(), 6, "no METEOR or other fields: {keys:?}");

@@ -26,6 +26,9 @@ pub struct Args {
 #[derive(Debug, Subcommand)]
 pub enum Target {
     /// BLEU-1..4, CIDEr-D and ROUGE-L of generated captions against references.
+    ///
+    /// METEOR is not computed: METEOR 1.5 (Java, WordNet, paraphrase tables) has no faithful
+    /// re-implementation here, and an approximate value would not be comparable.
     Captions {
         /// JSON object: id -> reference caption (string or list of strings).
         #[arg(long)]
@@ -70,6 +73,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let json = match args.target {
         Target::Captions { refs, hyps } => {
             let (refs, hyps) = load_captions(&refs, &hyps)?;
+            eprintln!("note: METEOR is not computed (no faithful implementation of METEOR 1.5)");
             serde_json::to_string(&eval::caption_scores(&refs, &hyps))?
         }
         Target::Interactions { input } => {

@@ -87,4 +87,15 @@ mod tests {
         assert_eq!(lcs_len(&b, &a), 4);
         assert_eq!(lcs_len::<char>(&[], &b), 0);
     }
+
+    #[test]
+    fn empty_sentences_follow_coco_split() {
+        let t = |s: &str| s.split_whitespace().map(str::to_string).collect::<Vec<_>>();
+        assert_eq!(rouge_l_sample(&[t("a b")], &t("")), 0.0);
+        assert_eq!(rouge_l_sample(&[t("")], &t("")), 1.0);
+        // Max precision and max recall are taken over different references.
+        let f = rouge_l_sample(&[t("a b c d"), t("a x")], &t("a b"));
+        let (p, r) = (1.0, 0.5); // P from either ref, R = 1/2 from "a x"
+        assert!((f - (1.0 + 1.44) * p * r / (r + 1.44 * p)).abs() < 1e-15);
+    }
 }

@@ -148,6 +148,11 @@ def captions():
          {"a": "forceps forceps forceps forceps", "b": "clip applier is clipping tissue"}),
         ("short_hypothesis", {"a": ["bipolar forceps is grasping tissue"], "b": ["clip applier is clipping tissue"]},
          {"a": "bipolar forceps", "b": "clip applier is clipping"}),
+        # coco-caption's ROUGE splits "" into [""], so an empty pair has LCS 1 and scores 1.
+        ("empty_reference_and_hypothesis", {"a": [""], "b": ["suction is idle tissue"]},
+         {"a": "", "b": "suction is idle"}),
+        ("punctuation_only_hypothesis", {"a": ["bipolar forceps is grasping tissue"], "b": ["stapler is stapling tissue"]},
+         {"a": ", . ;", "b": "Stapler is stapling tissue."}),
     ]
     out = []
     for name, r, h in cases:
