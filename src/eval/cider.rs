@@ -5,7 +5,10 @@
 //! * Per n: clipped cosine Σ min(h, r)·r / (‖h‖‖r‖) (left unnormalised when a norm is 0),
 //!   times the Gaussian length penalty exp(−δ²/(2·6²)), where the "length" is the number of
 //!   **bigram** occurrences (coco-caption counts `n == 1` with 0-based n); mean over n,
-//!   mean over references, ×10; the corpus score is the mean over samples.
+//!   mean over references, ×10; the corpus score is the mean over samples. The bigram
+//!   count is max(0, words − 1), so δ equals the word-length difference whenever both
+//!   sentences have a word, and an empty side scores 0 anyway: the quirk is kept but can
+//!   never change a score.
 //!
 //! Consequences of the corpus-df design worth knowing: a one-sample corpus always scores 0
 //! (log 1 − log 1 = 0 for every n-gram), and an n-gram present in every sample's references

@@ -21,12 +21,16 @@ use super::numpy_sum;
 /// Edge-classification scores.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct InteractionScores {
+    /// Fraction of edges whose argmax logit is the label.
     pub acc: f64,
+    /// Σ per-class AP / num_classes.
     pub map: f64,
+    /// sklearn macro recall over labels in targets ∪ predictions.
     pub recall: f64,
 }
 
-/// Index of the first maximum (torch/numpy `argmax` tie rule). NaN never wins.
+/// Index of the first maximum (torch/numpy `argmax` tie rule); NaNs are passed over
+/// (validated input has none).
 pub fn argmax(row: &[f32]) -> usize {
     let mut best = 0;
     for (i, &v) in row.iter().enumerate() {
