@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 pub mod convert;
 pub mod infer;
 pub mod init;
+pub mod score;
 
 #[derive(Debug, Parser)]
 #[command(name = "surgscene", version, about = "Surgical scene understanding: captions and tool–tissue interaction graphs per frame")]
@@ -21,6 +22,8 @@ pub enum Command {
     Convert(convert::Args),
     /// Run the model on one frame and print its report.
     Infer(infer::Args),
+    /// Compute caption or interaction metrics from JSON files (SPEC §8).
+    Score(score::Args),
 }
 
 /// Run a parsed command line.
@@ -29,5 +32,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Init(a) => init::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Infer(a) => infer::run(a),
+        Command::Score(a) => score::run(a),
     }
 }
