@@ -3,9 +3,11 @@
 use clap::{Parser, Subcommand};
 
 pub mod convert;
+pub mod eval;
 pub mod infer;
 pub mod init;
 pub mod score;
+pub mod train;
 
 #[derive(Debug, Parser)]
 #[command(name = "surgscene", version, about = "Surgical scene understanding: captions and tool–tissue interaction graphs per frame")]
@@ -24,6 +26,10 @@ pub enum Command {
     Infer(infer::Args),
     /// Compute caption or interaction metrics from JSON files (SPEC §8).
     Score(score::Args),
+    /// Train a stage: extractor (CICL), caption, graph, or an MTL regime.
+    Train(train::Args),
+    /// Run a model over a dataset split and print BLEU/CIDEr/ROUGE-L/Acc/mAP/Recall.
+    Eval(eval::Args),
 }
 
 /// Run a parsed command line.
@@ -33,5 +39,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Convert(a) => convert::run(a),
         Command::Infer(a) => infer::run(a),
         Command::Score(a) => score::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }

@@ -23,7 +23,7 @@ fn gray(x: &Tensor) -> Result<Tensor> {
     let r = x.narrow(1, 0, 1)?;
     let g = x.narrow(1, 1, 1)?;
     let b = x.narrow(1, 2, 1)?;
-    ((r * 0.299)? + (g * 0.587)? + (b * 0.114)?)
+    (r * 0.299)? + (g * 0.587)? + (b * 0.114)?
 }
 
 /// Colour jitter with factors drawn from `rng`.

@@ -39,7 +39,7 @@ pub fn incremental_distillation(new_v1: &Tensor, new_v2: &Tensor, old_v1: &Tenso
     let l2: Vec<usize> = labels.iter().chain(labels.iter()).copied().collect();
     let a = supcon(&Tensor::cat(&[&old_v1.detach(), new_v1], 0)?, &l2, tau)?;
     let b = supcon(&Tensor::cat(&[&old_v2.detach(), new_v2], 0)?, &l2, tau)?;
-    ((a + b)? * 0.5)
+    (a + b)? * 0.5
 }
 
 /// Caption cross-entropy with label smoothing ε spread over all V classes (SPEC §4.7).
