@@ -1,0 +1,1 @@
+"""Stand-in for the authors' `data` package: only so that `vocab.pkl` pickles a `data.vocab.Vocab`."""
