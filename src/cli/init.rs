@@ -33,6 +33,58 @@ pub struct Args {
     /// Store weights as f16 (compute stays f32).
     #[arg(long)]
     pub f16: bool,
+    /// Override widths (default: the paper's, or the tiny preset with --tiny).
+    #[arg(long)]
+    pub base_width: Option<usize>,
+    #[arg(long)]
+    pub d_model: Option<usize>,
+    #[arg(long)]
+    pub d_ff: Option<usize>,
+    #[arg(long)]
+    pub heads: Option<usize>,
+    #[arg(long)]
+    pub word_dim: Option<usize>,
+    #[arg(long)]
+    pub readout_hidden: Option<usize>,
+    /// Frame variant: network input size, `WxH` (default 640x512).
+    #[arg(long)]
+    pub frame_size: Option<String>,
+    /// Model name written to config.json.
+    #[arg(long)]
+    pub name: Option<String>,
+}
+
+/// Apply the width overrides of `init` to a config.
+fn apply_overrides(c: &mut ModelConfig, a: &Args) -> anyhow::Result<()> {
+    if let Some(v) = a.base_width {
+        c.extractor.base_width = v;
+    }
+    if let Some(v) = a.d_model {
+        c.caption.d_model = v;
+    }
+    if let Some(v) = a.d_ff {
+        c.caption.d_ff = v;
+    }
+    if let Some(v) = a.heads {
+        c.caption.heads = v;
+    }
+    if let Some(v) = a.word_dim {
+        c.graph.word_dim = v;
+    }
+    if let Some(v) = a.readout_hidden {
+        c.graph.readout_hidden = v;
+    }
+    if let Some(fs) = &a.frame_size {
+        let (w, h) = fs.split_once('x').ok_or_else(|| anyhow::anyhow!("--frame-size {fs}: expected WxH"))?;
+        c.extractor.frame_size = [w.parse()?, h.parse()?];
+    }
+    if let Some(n) = &a.name {
+        c.name = n.clone();
+    }
+    if c.caption.d_model % c.caption.heads != 0 {
+        anyhow::bail!("--d-model {} is not divisible by --heads {}", c.caption.d_model, c.caption.heads);
+    }
+    Ok(())
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -42,6 +94,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => crate::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect(),
     };
     let mut config = if args.tiny { ModelConfig::tiny(variant, vocab) } else { ModelConfig::paper(variant, vocab) };
+    apply_overrides(&mut config, &args)?;
     let wv = match &args.word2vec {
         Some(p) => {
             config.word_vectors_source = format!("{}", p.display());

@@ -124,7 +124,12 @@ impl ConvBn {
                 return y.broadcast_add(&f.bias);
             }
         }
-        let y = x.conv2d(&self.conv, self.padding, self.stride, 1, 1)?;
+        // Training: im2col + matmul (fast backward). Eval without folding: candle's conv2d.
+        let y = if train {
+            super::im2col::conv2d(x, &self.conv, self.padding, self.stride)?
+        } else {
+            x.conv2d(&self.conv, self.padding, self.stride, 1, 1)?
+        };
         let y = match &self.cbs {
             Some(k) => depthwise3x3(&y, k)?,
             None => y,

@@ -4,6 +4,7 @@
 
 pub mod cifar_resnet;
 pub mod conv_bn;
+pub mod im2col;
 pub mod imagenet_resnet;
 pub mod resize;
 pub mod roi_align;
