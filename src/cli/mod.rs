@@ -1,5 +1,8 @@
 //! The `surgscene` command line: one subcommand a verb, one file a subcommand.
 
+pub mod data;
+pub mod synth;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -10,9 +13,17 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-pub enum Command {}
+pub enum Command {
+    /// Generate a synthetic dataset (EndoVis18 / TORS layout).
+    Synth(synth::Args),
+    /// Check, count or build the vocabulary of a dataset folder.
+    Data(data::Args),
+}
 
 /// Run a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Synth(a) => synth::run(a),
+        Command::Data(a) => data::run(a),
+    }
 }

@@ -2,6 +2,7 @@
 //! sequence splits, the caption vocabulary (SPEC §4.1) and a synthetic scene generator that
 //! writes data in exactly that layout.
 
+pub mod annotate;
 pub mod endovis;
 pub mod error;
 pub mod splits;

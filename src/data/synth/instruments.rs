@@ -209,8 +209,8 @@ pub fn parts(p: &Pose) -> (Vec<Part>, TipFrame) {
             let b = wrist(&mut out, 1.0 * r, 0.95 * r, DARK_STEEL);
             let cart = Material { albedo: [0.12, 0.45, 0.55], spec: 0.3, shine: 4 };
             let open = p.open * 0.18;
-            out.push(jaw(b, rot(d, -open), 4.4 * r, 0.62 * r, 0.55 * r, cart));
-            out.push(jaw(b, rot(d, open), 4.4 * r, 0.55 * r, 0.5 * r, DARK_STEEL));
+            out.push(jaw(b, rot(d, -open), 4.4 * r, 0.85 * r, 0.8 * r, cart));
+            out.push(jaw(b, rot(d, open), 4.4 * r, 0.75 * r, 0.7 * r, DARK_STEEL));
             (b, 4.4 * r)
         }
         9 => {

@@ -105,7 +105,7 @@ pub struct SequenceRenderer {
 }
 
 /// Seed of one sequence: mixes the run seed, the domain and the sequence index.
-fn sequence_seed(cfg: &SynthConfig, seq_index: u32) -> u64 {
+pub(crate) fn sequence_seed(cfg: &SynthConfig, seq_index: u32) -> u64 {
     let d = match cfg.domain {
         Domain::Source => 0x5eed_0001u64,
         Domain::Target => 0x5eed_0002u64,

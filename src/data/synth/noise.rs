@@ -34,8 +34,9 @@ impl Noise {
         let yf = y.floor();
         let (ix, iy) = (xf as i32, yf as i32);
         let (fx, fy) = (x - xf, y - yf);
-        let sx = fx * fx * (3.0 - 2.0 * fx);
-        let sy = fy * fy * (3.0 - 2.0 * fy);
+        // Quintic fade: continuous second derivative, so shading from noise heights shows no lattice.
+        let sx = fx * fx * fx * (fx * (fx * 6.0 - 15.0) + 10.0);
+        let sy = fy * fy * fy * (fy * (fy * 6.0 - 15.0) + 10.0);
         let a = unit(hash(ix, iy, self.seed));
         let b = unit(hash(ix + 1, iy, self.seed));
         let c = unit(hash(ix, iy + 1, self.seed));

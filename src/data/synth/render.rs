@@ -3,7 +3,7 @@
 //! haze, vignetting and sensor noise. Boxes come from the owned pixels, so they are exactly
 //! the visible extent of each instrument, clipped to the frame.
 
-use super::instruments::{self, contact_point, offset, parts, rotate, unit};
+use super::instruments::{self, contact_point, offset, parts, rotate};
 use super::noise::{mix3, smoothstep, Noise};
 use super::raster::{Canvas, Capsule, Material};
 use super::scene::{MarkKind, Scene, ToolState};
@@ -50,7 +50,7 @@ impl Optics {
             }
         }
         match domain {
-            Domain::Source => Optics { vignette, tint: [1.04, 0.98, 0.92], exposure: 1.0 },
+            Domain::Source => Optics { vignette, tint: [1.04, 0.98, 0.92], exposure: 1.12 },
             Domain::Target => Optics { vignette, tint: [0.95, 1.0, 1.07], exposure: 1.15 },
         }
     }
@@ -146,12 +146,13 @@ pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &N
         let (_, tip) = parts(&st.pose);
         let cp = contact_point(&tip, st.pose.radius);
         let r = st.pose.radius;
-        let origin = [cp[0], cp[1] - 2.2 * r];
+        let origin = [cp[0], cp[1] - 2.5 * r];
         let e = st.engage;
-        cv.disc(origin, 4.5 * r, |p, d, x, y| {
-            let n = noise.fbm(x as f32 / (0.9 * r), (y as f32 + tf * 3.0 * scene.scale) / (0.9 * r), 3);
-            let a = 0.75 * e * (1.0 - d).powf(1.3) * smoothstep(0.3, 0.75, n);
-            *p = mix3(*p, [0.88, 0.88, 0.86], a);
+        // A billowing plume rising from the tip: grey-white, textured, drifting upwards.
+        cv.disc(origin, 5.5 * r, |p, d, x, y| {
+            let n = noise.fbm(x as f32 / (1.4 * r), (y as f32 + tf * 4.0 * scene.scale) / (1.4 * r), 4);
+            let a = e * (1.0 - d * d).powf(1.5) * (0.35 + 0.65 * smoothstep(0.3, 0.6, n));
+            *p = mix3(*p, [0.80, 0.80, 0.79], a.min(0.92));
         });
         let flicker = 0.5 + 0.5 * noise.white(t as i32, st.track as i32, 7);
         cv.disc(cp, 0.35 * r, |p, d, _, _| {
@@ -292,9 +293,15 @@ fn draw_marks(cv: &mut Canvas, scene: &Scene, cam: [f32; 2], t: f32) {
                     None => 1.0,
                 };
                 let r = s * grow * shrink;
-                cv.disc(pos, r, |p, d, _, _| *p = mix3(*p, [0.34, 0.02, 0.03], 0.92 * smoothstep(1.0, 0.8, d)));
-                let hl = [pos[0] - 0.3 * r, pos[1] - 0.35 * r];
-                cv.disc(hl, 0.22 * r, |p, d, _, _| *p = mix3(*p, [0.95, 0.9, 0.9], 0.7 * (1.0 - d) * (1.0 - d)));
+                // Glossy pooled blood: deep red, brighter towards the rim, with highlights.
+                cv.disc(pos, r, |p, d, _, _| {
+                    let c = mix3([0.30, 0.01, 0.02], [0.55, 0.04, 0.05], d * d);
+                    *p = mix3(*p, c, 0.95 * smoothstep(1.0, 0.85, d));
+                });
+                for (hx, hy, hr) in [(-0.35f32, -0.3f32, 0.2f32), (0.25, -0.45, 0.1), (0.1, 0.3, 0.08)] {
+                    let hl = [pos[0] + hx * r, pos[1] + hy * r];
+                    cv.disc(hl, hr * r, |p, d, _, _| *p = mix3(*p, [1.0, 0.93, 0.93], 0.8 * (1.0 - d) * (1.0 - d)));
+                }
             }
         }
     }
@@ -348,7 +355,6 @@ fn draw_held(cv: &mut Canvas, scene: &Scene, st: &ToolState, tip: &instruments::
         }
         _ => {}
     }
-    let _ = unit;
 }
 
 /// Haze, vignetting, exposure drift, white balance and sensor noise; to 8 bits.

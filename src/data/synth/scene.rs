@@ -216,7 +216,7 @@ impl Scene {
             wf * 0.5 + ang.cos() * wf * centre_k + rng.random_range(-0.08..0.08) * wf,
             hf * 0.5 + ang.sin() * hf * centre_k + rng.random_range(-0.08..0.08) * hf,
         ];
-        let radius = 34.0 * self.scale * rng.random_range(0.85..1.15);
+        let radius = 40.0 * self.scale * rng.random_range(0.85..1.15);
         let mut track = Track {
             class,
             radius,
@@ -274,13 +274,18 @@ impl Scene {
                 let r = tr.radius;
                 let mk = |kind, appear: usize, full: usize, size, vanish| Mark { kind, pos, dir: tip.dir, size, appear, full, vanish };
                 match k {
-                    instruments::CAUTERIZATION => marks.push(mk(MarkKind::Char, seg.start + 8, seg.end(), 0.8 * r, None)),
+                    instruments::CAUTERIZATION => {
+                        // Centred a little beyond the tip so the burn shows around it.
+                        let mut m = mk(MarkKind::Char, seg.start + 8, seg.start + 30, 1.0 * r, None);
+                        m.pos = [pos[0] + tip.dir[0] * 0.5 * r, pos[1] + tip.dir[1] * 0.5 * r];
+                        marks.push(m)
+                    }
                     instruments::CUTTING => marks.push(mk(MarkKind::Incision, seg.start + 8, seg.end(), 1.6 * r, None)),
                     instruments::CLIPPING => marks.push(mk(MarkKind::Clip, mid, mid, r, None)),
                     instruments::STAPLE => marks.push(mk(MarkKind::Staples, seg.start + seg.len / 3, seg.start + seg.len / 3, tip.jaw_len, None)),
                     instruments::SUTURING => marks.push(mk(MarkKind::Stitch, seg.start + seg.len * 2 / 3, seg.start + seg.len * 2 / 3, r, None)),
                     instruments::SUCTION => {
-                        marks.push(mk(MarkKind::BloodPool, seg.start.saturating_sub(40), seg.start, 2.2 * r, Some(seg.end())))
+                        marks.push(mk(MarkKind::BloodPool, seg.start.saturating_sub(40), seg.start, 2.8 * r, Some(seg.end())))
                     }
                     _ => {}
                 }
@@ -369,11 +374,14 @@ impl Scene {
             instruments::STAPLE => lerp(0.8, 0.0, smoothstep(0.1, 0.3, phase)),
             _ => 0.3 + 0.25 * (0.15 * tf + tr.phase[1]).sin(),
         };
+        // While in contact the wrist holds its articulation, so the contact point stays put.
+        let mid = (seg.start + seg.len / 2) as f32;
+        let bend = lerp(tr.bend(tf), tr.bend(mid), engage);
         let pose = Pose {
             class: tr.class,
             entry,
             tip,
-            bend: 0.3 * (0.02 * tf + tr.phase[2]).sin(),
+            bend,
             open: open.clamp(0.0, 1.0),
             z,
             roll: 0.6 * (0.017 * tf + tr.phase[3]).sin(),
@@ -384,6 +392,10 @@ impl Scene {
 }
 
 impl Track {
+    fn bend(&self, t: f32) -> f32 {
+        0.3 * (0.02 * t + self.phase[2]).sin()
+    }
+
     /// Where the wrist would be without contact: smooth Lissajous wandering.
     fn free_tip(&self, t: f32) -> [f32; 2] {
         [

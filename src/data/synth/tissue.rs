@@ -3,7 +3,7 @@
 //! highlights and old blood stains. Rendered once per sequence on a canvas larger than the
 //! frame; the camera then looks at a moving window of it.
 
-use super::noise::{lerp, mix3, smoothstep, Noise};
+use super::noise::{mix3, smoothstep, Noise};
 use super::Domain;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -53,9 +53,9 @@ fn palette(domain: Domain) -> Palette {
             surround_a: [0.38, 0.08, 0.10],
             surround_b: [0.55, 0.18, 0.20],
             vessel: [0.70, 0.10, 0.16],
-            grain: 0.009,
+            grain: 0.011,
             dome: 0.15,
-            wet: 1.25,
+            wet: 0.55,
         },
     }
 }
@@ -94,8 +94,8 @@ fn grow_vessels(rng: &mut ChaCha8Rng, w: f32, h: f32, s: f32, count: usize, base
         let mut v = Vessel { pts: vec![p], width: vec![wd] };
         let steps = rng.random_range(12..40);
         for _ in 0..steps {
-            ang += rng.random_range(-0.35..0.35);
-            let step = 14.0 * s;
+            ang += rng.random_range(-0.22..0.22);
+            let step = 10.0 * s;
             p = [p[0] + ang.cos() * step, p[1] + ang.sin() * step];
             wd *= 0.985;
             v.pts.push(p);
@@ -116,7 +116,7 @@ impl TissueBase {
         let noise = Noise::new(rng.random());
         let shape = OrganShape {
             c: [wf * rng.random_range(0.42..0.58), hf * rng.random_range(0.42..0.58)],
-            r: [wf * rng.random_range(0.36..0.48), hf * rng.random_range(0.38..0.52)],
+            r: [wf * rng.random_range(0.32..0.58), hf * rng.random_range(0.36..0.62)],
             harm: [
                 (rng.random_range(0.04..0.12), rng.random_range(0.0..6.3)),
                 (rng.random_range(0.02..0.07), rng.random_range(0.0..6.3)),
@@ -129,14 +129,16 @@ impl TissueBase {
         let mut height = vec![0.0f32; w * h];
         let mut albedo = vec![[0.0f32; 3]; w * h];
         let mut inside = vec![0.0f32; w * h];
+        let mut bump = vec![0.0f32; w * h];
         let dome_h = pal.dome * wf;
         let target = domain == Domain::Target;
         height
             .par_chunks_mut(w)
             .zip(albedo.par_chunks_mut(w))
             .zip(inside.par_chunks_mut(w))
+            .zip(bump.par_chunks_mut(w))
             .enumerate()
-            .for_each(|(y, ((hrow, arow), irow))| {
+            .for_each(|(y, (((hrow, arow), irow), brow))| {
                 let yf = y as f32 + 0.5;
                 for x in 0..w {
                     let xf = x as f32 + 0.5;
@@ -147,7 +149,7 @@ impl TissueBase {
                     let n_hi = noise.fbm(xf / grain + 71.0, yf / grain, 2);
                     let organ_col = {
                         let c = mix3(pal.organ_dark, pal.organ_light, smoothstep(0.25, 0.75, n_lo) * 0.8 + n_hi * 0.2);
-                        let patch = smoothstep(0.62, 0.75, n_mid) * if target { 0.7 } else { 0.25 };
+                        let patch = smoothstep(0.64, 0.8, n_mid) * if target { 0.45 } else { 0.25 };
                         mix3(c, pal.patch, patch)
                     };
                     let sur_col = {
@@ -160,32 +162,35 @@ impl TissueBase {
                     let dome = if rho < 1.0 { (1.0 - rho * rho).sqrt() } else { 0.0 };
                     let bumps = if target {
                         // Papillae: fine, round bumps.
-                        (noise.value(xf / (grain * 0.7), yf / (grain * 0.7)) - 0.5) * 0.9 * grain * 0.35
+                        (noise.value(xf / (grain * 0.7), yf / (grain * 0.7)) - 0.5) * grain * 0.12
                     } else {
-                        (n_hi - 0.5) * grain * 0.5
+                        (n_hi - 0.5) * grain * 0.18
                     };
                     let sur_h = (n_mid - 0.5) * 0.05 * wf * (1.0 - m);
-                    hrow[x] = dome * dome_h * m + (n_lo - 0.5) * 0.06 * wf + bumps + sur_h - (1.0 - m) * 0.02 * wf;
+                    hrow[x] = dome * dome_h * m + (n_lo - 0.5) * 0.06 * wf + sur_h - (1.0 - m) * 0.02 * wf;
+                    brow[x] = bumps;
                 }
             });
         // Vessels and old blood stains go into the albedo (and flatten the height a little).
-        let vessels = grow_vessels(rng, wf, hf, scale, if target { 26 } else { 14 }, if target { 2.2 } else { 4.0 });
+        let vessels = grow_vessels(rng, wf, hf, scale, if target { 14 } else { 8 }, if target { 3.0 } else { 6.0 });
         for v in &vessels {
             for (i, seg) in v.pts.windows(2).enumerate() {
                 let r = v.width[i];
-                stamp_segment(&mut albedo, &mut height, w, h, seg[0], seg[1], r, pal.vessel, 0.75);
+                stamp_segment(&mut albedo, &mut height, w, h, seg[0], seg[1], r, pal.vessel, 0.45);
             }
         }
         let stains = rng.random_range(1..4);
         for _ in 0..stains {
             let c = [rng.random_range(0.1..0.9) * wf, rng.random_range(0.1..0.9) * hf];
             let r = rng.random_range(18.0..50.0) * scale;
-            let lobes: Vec<[f32; 2]> = (0..5).map(|_| [c[0] + rng.random_range(-r..r), c[1] + rng.random_range(-r..r)]).collect();
+            let lobes: Vec<[f32; 2]> = (0..8).map(|_| [c[0] + rng.random_range(-r..r) * 0.5, c[1] + rng.random_range(-r..r) * 0.5]).collect();
             for l in lobes {
-                stamp_segment(&mut albedo, &mut height, w, h, c, l, r * 0.45, [0.32, 0.02, 0.03], 0.9);
+                stamp_segment(&mut albedo, &mut height, w, h, c, l, r * 0.55, [0.32, 0.02, 0.03], 0.8);
             }
         }
-        // Shade with the coaxial endoscope light: diffuse = n·v, glints where the wet surface faces the lens.
+        // Shade with the coaxial endoscope light: diffuse from the full (bumpy) normal; wet
+        // highlights from the smooth surface normal, broken into irregular patches by a wetness
+        // field. (Highlights from the bumpy normal would sit on the noise lattice and look tiled.)
         let mut px = vec![[0.0f32; 3]; w * h];
         let wet = pal.wet;
         px.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
@@ -194,16 +199,20 @@ impl TissueBase {
             for x in 0..w {
                 let xm = x.saturating_sub(1);
                 let xp = (x + 1).min(w - 1);
-                let gx = (height[y * w + xp] - height[y * w + xm]) * 0.5;
-                let gy = (height[yp * w + x] - height[ym * w + x]) * 0.5;
+                let sx = (height[y * w + xp] - height[y * w + xm]) * 0.5;
+                let sy = (height[yp * w + x] - height[ym * w + x]) * 0.5;
+                let gx = sx + (bump[y * w + xp] - bump[y * w + xm]) * 0.5;
+                let gy = sy + (bump[yp * w + x] - bump[ym * w + x]) * 0.5;
                 let nz = 1.0 / (1.0 + gx * gx + gy * gy).sqrt();
+                let nz_s = 1.0 / (1.0 + sx * sx + sy * sy).sqrt();
                 let diffuse = 0.22 + 0.85 * nz.powf(1.6);
-                let mut g = nz;
-                for _ in 0..8 {
-                    g *= g; // nz^256: a tight glint lobe.
-                }
-                let wetness = wet * lerp(0.4, 1.0, noise.value(x as f32 / (grain * 2.0) + 5.0, y as f32 / (grain * 2.0)));
-                let spec = (g * wetness).min(1.0) * 0.85;
+                let (xf, yf) = (x as f32, y as f32);
+                let (rx, ry) = (0.8 * xf - 0.6 * yf, 0.6 * xf + 0.8 * yf);
+                let wetf = noise.fbm(rx / (grain * 1.6) + 5.0, ry / (grain * 1.6), 4);
+                let spots = smoothstep(0.6, 0.74, wetf);
+                let lobe = nz_s.powi(40);
+                // Patch cores saturate (specular), their rims fade.
+                let spec = (lobe * spots * spots * wet * 1.2 + lobe * 0.08).min(1.0);
                 let a = albedo[y * w + x];
                 row[x] = [a[0] * diffuse + spec, a[1] * diffuse + spec * 0.97, a[2] * diffuse + spec * 0.95];
             }
@@ -248,7 +257,7 @@ fn stamp_segment(albedo: &mut [[f32; 3]], height: &mut [f32], w: usize, h: usize
             let t = ((px * dx + py * dy) * inv).clamp(0.0, 1.0);
             let (qx, qy) = (px - t * dx, py - t * dy);
             let d = (qx * qx + qy * qy).sqrt();
-            let k = alpha * (1.0 - smoothstep(r * 0.4, r + 1.0, d));
+            let k = alpha * (1.0 - smoothstep(r * 0.2, r * 1.3 + 1.0, d));
             if k > 0.0 {
                 let i = y * w + x;
                 albedo[i] = mix3(albedo[i], col, k);
