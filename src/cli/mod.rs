@@ -3,10 +3,12 @@
 use clap::{Parser, Subcommand};
 
 pub mod convert;
+pub mod data;
 pub mod eval;
 pub mod infer;
 pub mod init;
 pub mod score;
+pub mod synth;
 pub mod train;
 
 #[derive(Debug, Parser)]
@@ -18,28 +20,34 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Run the model on one frame and print its report.
+    Infer(infer::Args),
     /// Write a randomly initialised model (reference initialisation) as a weights folder.
     Init(init::Args),
     /// Import the authors' PyTorch checkpoints into a native weights folder.
     Convert(convert::Args),
-    /// Run the model on one frame and print its report.
-    Infer(infer::Args),
-    /// Compute caption or interaction metrics from JSON files (SPEC §8).
-    Score(score::Args),
+    /// Generate a synthetic dataset (EndoVis18 / TORS layout).
+    Synth(synth::Args),
+    /// Check, count or build the vocabulary of a dataset folder.
+    Data(data::Args),
     /// Train a stage: extractor (CICL), caption, graph, or an MTL regime.
     Train(train::Args),
     /// Run a model over a dataset split and print BLEU/CIDEr/ROUGE-L/Acc/mAP/Recall.
     Eval(eval::Args),
+    /// Compute caption or interaction metrics from JSON files (SPEC §8).
+    Score(score::Args),
 }
 
 /// Run a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Infer(a) => infer::run(a),
         Command::Init(a) => init::run(a),
         Command::Convert(a) => convert::run(a),
-        Command::Infer(a) => infer::run(a),
-        Command::Score(a) => score::run(a),
+        Command::Synth(a) => synth::run(a),
+        Command::Data(a) => data::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Score(a) => score::run(a),
     }
 }
