@@ -317,7 +317,7 @@ def write_frame_variant(out: Path, m: Models, s: Sizes, frame: np.ndarray, spec:
     gen = torch.Generator().manual_seed(SEED + 6)
     grad_w = torch.randn(pooled.shape, generator=gen)
     (grad,) = torch.autograd.grad((pooled * grad_w).sum(), fmap)
-    verified = check_against_torchvision(fmap.detach(), rois, pooled.detach(), grad_w, grad, s)
+    check_against_torchvision(fmap.detach(), rois, pooled.detach(), grad_w, grad, s)
     feats = pooled.detach().mean(dim=(2, 3))
     out_h = heads(m.caption, m.graph, m.word_table, feats, frame, boxes, labels, s.regions)
     t = {
@@ -343,7 +343,7 @@ def write_frame_variant(out: Path, m: Models, s: Sizes, frame: np.ndarray, spec:
         "input_size": list(s.frame_frame_size),
         "resize": "cv2.resize(frame_uint8, input_size, interpolation=INTER_LINEAR), then /255, CHW RGB",
         "roi_align": {"output_size": s.roi_size, "spatial_scale": 1 / 32, "sampling_ratio": s.roi_sampling_ratio,
-                      "aligned": True, "checked_against_torchvision": verified},
+                      "aligned": True},
         "boxes": [{"box": b, "label": l, "name": NODE_CLASSES[l]} for b, l in zip(boxes, labels)],
         "caption": out_h.caption,
         "beam_tokens": out_h.beam_tokens.tolist(),

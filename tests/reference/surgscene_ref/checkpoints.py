@@ -4,13 +4,80 @@ native safetensors layout.
 Legacy = the pre-1.6 non-zip `torch.save` format the authors' PyTorch 1.1 wrote; zip = the
 format any newer torch writes. A loader must read both.
 """
+import io
 import pickle
+import pickletools
 from collections import Counter, OrderedDict
 
 import torch
 from safetensors.torch import save_file
 
-LEGACY = dict(_use_new_zipfile_serialization=False)
+
+
+_ELEMENT_SIZE = {"FloatStorage": 4, "LongStorage": 8, "BoolStorage": 1, "DoubleStorage": 8, "IntStorage": 4,
+                 "ByteStorage": 1, "HalfStorage": 2}
+
+
+def save_legacy(obj, path):
+    """torch.save in the legacy non-zip format, made byte-for-byte reproducible.
+
+    The legacy writer names each storage by its memory address (as PyTorch 1.1 did) and writes
+    the storages sorted by that name, so two runs differ. We rename the keys to same-length
+    counters in order of first use in the object pickle, then rewrite the key list and the
+    storage records in that order. torch.load reads the records in key-list order.
+    """
+    buf = io.BytesIO()
+    torch.save(obj, buf, _use_new_zipfile_serialization=False)
+    raw = buf.getvalue()
+    f = io.BytesIO(raw)
+    for _ in range(3):  # magic number, protocol version, sys_info
+        pickle.load(f)
+    obj_start = f.tell()
+    # read the object pickle with inert classes, recording ('storage', type, key, loc, numel)
+    keys, kinds = [], {}
+
+    class Inert:
+        def __init__(self, *a, **k):
+            pass
+
+        def __setitem__(self, k, v):
+            pass
+
+        def __setstate__(self, state):
+            pass
+
+    class KeyCollector(pickle.Unpickler):
+        def find_class(self, module, name):
+            if name.endswith("Storage"):
+                return name
+            return Inert
+
+        def persistent_load(self, pid):
+            if pid[2] not in kinds:
+                keys.append(pid[2])
+                kinds[pid[2]] = pid[1]
+            return None
+
+    KeyCollector(f).load()
+    obj_end = f.tell()
+    listed = pickle.load(f)
+    assert set(listed) == set(keys)
+    records = {}
+    for k in listed:
+        numel = int.from_bytes(f.read(8), "little")
+        records[k] = numel.to_bytes(8, "little") + f.read(numel * _ELEMENT_SIZE[kinds[k]])
+    assert f.read() == b""
+    rename = {k: str(10 ** (len(k) - 1) + i) for i, k in enumerate(keys)}
+    assert len(set(len(v) for v in rename.values())) == 1 and not set(rename.values()) & set(keys)
+    obj_bytes = raw[obj_start:obj_end]
+    for k, v in rename.items():
+        obj_bytes = obj_bytes.replace(k.encode(), v.encode())
+    out = raw[:obj_start] + obj_bytes + pickle.dumps([rename[k] for k in keys], protocol=2)
+    out += b"".join(records[k] for k in keys)
+    obj_check = torch.load(io.BytesIO(out), map_location="cpu", weights_only=False)
+    with open(path, "wb") as fh:
+        fh.write(out)
+    return obj_check
 
 
 def extractor_state(resnet, head) -> OrderedDict:
@@ -24,7 +91,10 @@ def extractor_state(resnet, head) -> OrderedDict:
 
 
 def save_extractor(path, resnet, head, legacy: bool):
-    torch.save(extractor_state(resnet, head), path, **(LEGACY if legacy else {}))
+    if legacy:
+        save_legacy(extractor_state(resnet, head), path)
+    else:
+        torch.save(extractor_state(resnet, head), path)
 
 
 def save_caption(path, caption, epoch=23, val_cider=2.0261, best_cider=2.0261):
@@ -34,8 +104,8 @@ def save_caption(path, caption, epoch=23, val_cider=2.0261, best_cider=2.0261):
 
 
 def save_graph(path, graph):
-    torch.save({"lr": 1e-5, "b_s": 32, "bias": True, "bn": False, "dropout": 0.3, "layers": 1,
-                "multi_head": False, "diff_edge": False, "state_dict": graph.state_dict()}, path, **LEGACY)
+    save_legacy({"lr": 1e-5, "b_s": 32, "bias": True, "bn": False, "dropout": 0.3, "layers": 1,
+                "multi_head": False, "diff_edge": False, "state_dict": graph.state_dict()}, path)
 
 
 def mtl_state(resnet, caption, graph) -> OrderedDict:
