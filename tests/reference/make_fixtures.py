@@ -90,7 +90,7 @@ class Models:
     """Seeded reference init (SPEC §1.1, §4.4, §5.6), BN calibrated and perturbed, zero-init
     parameters perturbed, all weights but the CBS kernels rounded to the bf16 grid (perturb.py)."""
 
-    def __init__(self, s: Sizes, rng: np.random.Generator, caption_frames):
+    def __init__(self, s: Sizes, rng: np.random.Generator, caption_frames, caption_tries: int):
         self.s = s
         torch.manual_seed(SEED + 1)
         self.extractor = ResNetCBS(s.base_width, use_cbs=True)
@@ -119,7 +119,7 @@ class Models:
         grid = lambda v: torch.tensor(v, dtype=torch.float32).to(torch.bfloat16).to(torch.float32).tolist()
         self.word2vec = {name: grid(rng.normal(0, 0.15, s.word_dim)) for name in NODE_CLASSES + ["tissue"]}
         self.word_table = torch.tensor([self.word2vec[n] for n in NODE_CLASSES], dtype=torch.float32)
-        self.caption, self.caption_seed = self._choose_caption(caption_frames)
+        self.caption, self.caption_seed = self._choose_caption(caption_frames, caption_tries)
 
     def _build_caption(self, seed: int) -> CaptionModel:
         s = self.s
@@ -131,7 +131,7 @@ class Models:
         perturb.round_to_bf16_grid(cap)
         return cap.eval()
 
-    def _choose_caption(self, frames, tries: int = 150):
+    def _choose_caption(self, frames, tries: int):
         """First caption seed whose beam search exercises <eos>: frame A's best beam ends with
         <eos> between steps 3 and 18 (so the frozen beam's token 0 follows it), and in frame B
         some beam finishes early while the best caption still has at least two words. Random weights rarely pick <eos>; the search keeps the
@@ -199,7 +199,8 @@ def write_native(out: Path, m: Models, s: Sizes, extractor, variant: str, mode: 
         "mode": mode,
         "seed": SEED,
         "torch": torch.__version__,
-        "weights": "seeded random init (SPEC §1.1, §4.4, §5.6), BN stats calibrated then perturbed; not trained",
+        "weights": "seeded random init (SPEC §1.1, §4.4, §5.6); BN stats calibrated then perturbed, LayerNorm "
+                   "and zero biases perturbed, all but CBS kernels rounded to the bf16 grid; not trained",
         "cbs_sigma": {"extractor": s.sigma_extractor, "caption": s.sigma_caption, "graph": s.sigma_graph},
         "caption_seed": m.caption_seed,
     }
@@ -418,7 +419,8 @@ def main():
     rng = np.random.default_rng(SEED)
     frame_a = smooth_frame(rng, FRAME_W, FRAME_H)
     frame_b = smooth_frame(rng, FRAME_W, FRAME_H)
-    models = Models(s, rng, [(frame_a, FRAME_A), (frame_b, FRAME_B)])
+    # the real sizes are ~100x slower per beam search: a short search, else the first seed
+    models = Models(s, rng, [(frame_a, FRAME_A), (frame_b, FRAME_B)], 6 if args.real else 150)
     n = write_resize_cases(root / "resize", np.random.default_rng(SEED + 7))
     print(f"resize: {n} cases")
     _, meta = write_crop_variant(root / mode, models, s, [("a", frame_a, FRAME_A), ("b", frame_b, FRAME_B)], mode)
