@@ -406,6 +406,27 @@ def write_resize_cases(out: Path, rng: np.random.Generator):
     return len(sizes)
 
 
+def check_paper_parameter_counts(m: Models):
+    """At the real sizes the modules must have SPEC §10.1's parameter counts exactly."""
+    def count(module, keep):
+        return sum(p.numel() for n, p in module.named_parameters() if keep(n))
+
+    fixed = lambda n: "kernel" in n or "pos_emb" in n  # noqa: E731
+    got = {
+        "extractor": count(m.extractor, lambda n: not fixed(n)),
+        "extractor_kernels": count(m.extractor, fixed),
+        "supcon_head": count(m.head, lambda n: True),
+        "caption_encoder": count(m.caption.encoder, lambda n: not fixed(n)),
+        "caption": count(m.caption, lambda n: not fixed(n)),
+        "caption_fixed": count(m.caption, fixed),
+        "graph": count(m.graph, lambda n: not fixed(n)),
+    }
+    want = {"extractor": 11_168_832, "extractor_kernels": 35_136, "supcon_head": 328_320,
+            "caption_encoder": 4_997_632, "caption": 17_651_712, "caption_fixed": 28_178, "graph": 2_393_691}
+    assert got == want, (got, want)
+    print(f"  parameter counts match SPEC §10.1: {got}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--real", action="store_true", help="paper sizes (base width 64, d_model 512, word 300)")
@@ -421,6 +442,8 @@ def main():
     frame_b = smooth_frame(rng, FRAME_W, FRAME_H)
     # the real sizes are ~100x slower per beam search: a short search, else the first seed
     models = Models(s, rng, [(frame_a, FRAME_A), (frame_b, FRAME_B)], 6 if args.real else 150)
+    if args.real:
+        check_paper_parameter_counts(models)
     n = write_resize_cases(root / "resize", np.random.default_rng(SEED + 7))
     print(f"resize: {n} cases")
     _, meta = write_crop_variant(root / mode, models, s, [("a", frame_a, FRAME_A), ("b", frame_b, FRAME_B)], mode)
