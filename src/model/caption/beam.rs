@@ -1,0 +1,125 @@
+//! Beam search as the authors run it (SPEC §4.6, §9.26): a fixed number of steps, finished
+//! beams propose only token 0 with their score unchanged, top-k over the flattened
+//! (beam × vocabulary) candidates with ties broken by the lower flat index, no length penalty.
+//! All beams of all samples are decoded together, one token per step, with cached keys/values.
+
+use std::cmp::Ordering;
+
+use candle_core::{bail, Result, Tensor, D};
+
+use super::decoder::MeshedDecoder;
+
+/// Score of every continuation of a finished beam other than token 0 (the reference's −999).
+const FINISHED_OTHER: f32 = -999.0;
+
+/// Descending by score (NaN first, as `torch.sort(descending=True)` places it), then ascending
+/// by index, so the order is deterministic.
+fn rank(a: (usize, f32), b: (usize, f32)) -> Ordering {
+    let by_score = match (a.1.is_nan(), b.1.is_nan()) {
+        (true, true) => Ordering::Equal,
+        (true, false) => Ordering::Less,
+        (false, true) => Ordering::Greater,
+        (false, false) => b.1.partial_cmp(&a.1).unwrap_or(Ordering::Equal),
+    };
+    by_score.then(a.0.cmp(&b.0))
+}
+
+/// Indices of the `k` best candidates, best first.
+pub fn top_k(candidates: &[f32], k: usize) -> Vec<usize> {
+    let mut idx: Vec<(usize, f32)> = candidates.iter().copied().enumerate().collect();
+    idx.sort_by(|&a, &b| rank(a, b));
+    idx.into_iter().take(k).map(|(i, _)| i).collect()
+}
+
+/// Per sample of `enc`: the best beam's `max_steps` tokens and its total log-probability.
+pub fn beam_search(
+    decoder: &MeshedDecoder,
+    enc: &Tensor,
+    enc_mask: &Tensor,
+    beam_size: usize,
+    max_steps: usize,
+    bos: u32,
+    eos: u32,
+) -> Result<Vec<(Vec<u32>, f32)>> {
+    let v = decoder.vocab_size();
+    if beam_size == 0 || beam_size > v {
+        bail!("beam search: beam size {beam_size} must be in 1..={v} (the vocabulary size)");
+    }
+    if max_steps == 0 {
+        bail!("beam search: max_steps must be at least 1");
+    }
+    let mut state = decoder.start(enc, enc_mask)?;
+    let samples = state.rows();
+    // Per decoding row (sample-major, `cur` beams per sample).
+    let mut cur = 1;
+    let mut words = vec![bos; samples];
+    let mut scores = vec![0f32; samples];
+    let mut alive = vec![true; samples];
+    let mut history: Vec<Vec<u32>> = vec![Vec::with_capacity(max_steps); samples];
+    for t in 0..max_steps {
+        let logits = decoder.step(&mut state, &words)?;
+        let logp: Vec<f32> = candle_nn::ops::log_softmax(&logits, D::Minus1)?.flatten_all()?.to_vec1()?;
+        if t > 0 {
+            for (a, &w) in alive.iter_mut().zip(&words) {
+                *a &= w != eos;
+            }
+        }
+        let rows = samples * beam_size;
+        let (mut parents, mut next_words, mut next_scores, mut next_alive, mut next_history) =
+            (Vec::with_capacity(rows), Vec::with_capacity(rows), Vec::with_capacity(rows), Vec::with_capacity(rows), Vec::with_capacity(rows));
+        let mut candidates = vec![0f32; cur * v];
+        for s in 0..samples {
+            for (f, c) in candidates.iter_mut().enumerate() {
+                let (row, w) = (s * cur + f / v, f % v);
+                *c = if alive[row] {
+                    scores[row] + logp[row * v + w]
+                } else if w == 0 {
+                    scores[row]
+                } else {
+                    FINISHED_OTHER
+                };
+            }
+            for f in top_k(&candidates, beam_size) {
+                let row = s * cur + f / v;
+                parents.push(row as u32);
+                next_words.push((f % v) as u32);
+                next_scores.push(candidates[f]);
+                next_alive.push(alive[row]);
+                let mut h = history[row].clone();
+                h.push((f % v) as u32);
+                next_history.push(h);
+            }
+        }
+        state.select_rows(&parents)?;
+        words = next_words;
+        scores = next_scores;
+        alive = next_alive;
+        history = next_history;
+        cur = beam_size;
+    }
+    Ok((0..samples)
+        .map(|s| {
+            let beams = &scores[s * cur..(s + 1) * cur];
+            let best = top_k(beams, 1)[0];
+            (history[s * cur + best].clone(), beams[best])
+        })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top_k_breaks_ties_by_lower_index() {
+        let c = [0.5f32, 1.0, -2.0, 1.0, 0.5, 1.0];
+        assert_eq!(top_k(&c, 4), vec![1, 3, 5, 0]);
+        assert_eq!(top_k(&c, 10).len(), 6);
+    }
+
+    #[test]
+    fn top_k_puts_nan_first_and_handles_infinities() {
+        let c = [f32::NEG_INFINITY, f32::NAN, 0.0, f32::INFINITY];
+        assert_eq!(top_k(&c, 4), vec![1, 3, 2, 0]);
+    }
+}

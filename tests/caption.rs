@@ -1,0 +1,139 @@
+//! Parity of the caption head with the PyTorch reference on the tiny fixture
+//! (`tests/fixtures/tiny`, made by `tests/reference/make_fixtures.py`): encoder levels and
+//! mask, teacher-forced logits, beam-search tokens, score and caption, CBS kernel tables.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use surgscene::model::caption::{tokens_to_caption, CaptionModel};
+use surgscene::model::cbs;
+use surgscene::model::config::ModelConfig;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny").join(name)
+}
+
+struct Fixture {
+    cfg: ModelConfig,
+    model: CaptionModel,
+    golden: HashMap<String, Tensor>,
+    json: serde_json::Value,
+}
+
+fn load() -> Fixture {
+    let cfg: ModelConfig = serde_json::from_str(&std::fs::read_to_string(fixture("native/config.json")).unwrap()).unwrap();
+    // SAFETY: the fixture file is not modified while the test runs.
+    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[fixture("native/model.safetensors")], DType::F32, &Device::Cpu) }.unwrap();
+    let model = CaptionModel::new(&cfg.caption, cfg.feature_dim(), cfg.vocab.len(), vb.pp("caption")).unwrap();
+    let golden = candle_core::safetensors::load(fixture("golden.safetensors"), &Device::Cpu).unwrap();
+    let json = serde_json::from_str(&std::fs::read_to_string(fixture("golden.json")).unwrap()).unwrap();
+    Fixture { cfg, model, golden, json }
+}
+
+/// Checks `|got − want| ≤ RTOL·|want| + ATOL` everywhere (numpy `allclose`) and returns the
+/// largest absolute difference. f32 results of a differently ordered computation differ by a
+/// few ulps of the tensor's scale (~1e-6 here), so a purely relative test is meaningless near 0.
+fn assert_close(got: &Tensor, want: &Tensor, what: &str) -> f32 {
+    const RTOL: f32 = 1e-4;
+    const ATOL: f32 = 1e-5;
+    assert_eq!(got.dims(), want.dims(), "{what}: shape");
+    let g: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+    let w: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+    let mut max_abs = 0f32;
+    for (i, (a, b)) in g.iter().zip(&w).enumerate() {
+        assert!((a - b).abs() <= RTOL * b.abs() + ATOL, "{what}: element {i}: {a} vs {b}");
+        max_abs = max_abs.max((a - b).abs());
+    }
+    eprintln!("{what}: max |diff| {max_abs:e}");
+    max_abs
+}
+
+const FRAMES: [&str; 2] = ["a", "b"];
+
+#[test]
+fn encoder_matches_reference() {
+    let f = load();
+    for x in FRAMES {
+        let feats = &f.golden[&format!("{x}_caption_input")];
+        let rows = f.json["frames"][x]["caption_input_rows_used"].as_u64().unwrap() as usize;
+        let (enc, mask) = f.model.encode(feats, &[rows], false).unwrap();
+        assert_close(&enc, &f.golden[&format!("{x}_enc_out")], &format!("frame {x} encoder"));
+        let want_mask: Vec<u8> = f.golden[&format!("{x}_enc_mask")].flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(mask.flatten_all().unwrap().to_vec1::<u8>().unwrap(), want_mask, "frame {x}");
+    }
+}
+
+#[test]
+fn teacher_forced_logits_match_reference() {
+    let f = load();
+    for x in FRAMES {
+        let tokens = f.golden[&format!("{x}_tf_tokens")].to_dtype(DType::U32).unwrap();
+        let want = &f.golden[&format!("{x}_tf_logits")];
+        // Decoder alone on the reference encoder output, then end to end.
+        let enc = &f.golden[&format!("{x}_enc_out")];
+        let mask = &f.golden[&format!("{x}_enc_mask")];
+        let logits = f.model.forward_teacher(&tokens, enc, mask, false).unwrap();
+        assert_close(&logits, want, &format!("frame {x} decoder logits"));
+        let (enc, mask) = f.model.encode(&f.golden[&format!("{x}_caption_input")], &[6], false).unwrap();
+        let logits = f.model.forward_teacher(&tokens, &enc, &mask, false).unwrap();
+        assert_close(&logits, want, &format!("frame {x} end-to-end logits"));
+    }
+}
+
+#[test]
+fn beam_search_matches_reference() {
+    let f = load();
+    let (bos, eos) = (f.cfg.bos_idx(), f.cfg.eos_idx());
+    let c = &f.cfg.caption;
+    for x in FRAMES {
+        let (enc, mask) = f.model.encode(&f.golden[&format!("{x}_caption_input")], &[6], false).unwrap();
+        let out = f.model.beam_search(&enc, &mask, c.beam_size, c.max_steps, bos, eos).unwrap();
+        assert_eq!(out.len(), 1);
+        let (tokens, score) = &out[0];
+        let want: Vec<u32> = f.golden[&format!("{x}_beam_tokens")].to_dtype(DType::U32).unwrap().to_vec1().unwrap();
+        assert_eq!(tokens, &want, "frame {x}");
+        let want_score: f32 = f.golden[&format!("{x}_beam_logprob")].to_vec1::<f32>().unwrap()[0];
+        assert!((score - want_score).abs() <= 1e-4 * want_score.abs(), "frame {x}: {score} vs {want_score}");
+        let caption = tokens_to_caption(tokens, &f.cfg.vocab, eos);
+        assert_eq!(caption, f.json["frames"][x]["caption"].as_str().unwrap(), "frame {x}");
+    }
+}
+
+#[test]
+fn both_frames_batched_give_the_same_beams() {
+    let f = load();
+    let feats = Tensor::cat(&[&f.golden["a_caption_input"], &f.golden["b_caption_input"]], 0).unwrap();
+    let (enc, mask) = f.model.encode(&feats, &[4, 6], false).unwrap();
+    let out = f.model.beam_search(&enc, &mask, 5, 20, f.cfg.bos_idx(), f.cfg.eos_idx()).unwrap();
+    for (i, x) in FRAMES.iter().enumerate() {
+        let want: Vec<u32> = f.golden[&format!("{x}_beam_tokens")].to_dtype(DType::U32).unwrap().to_vec1().unwrap();
+        assert_eq!(out[i].0, want, "frame {x}");
+    }
+}
+
+#[test]
+fn cbs_kernels_match_reference_tables() {
+    let f = load();
+    let tables = &f.json["kernel_tables"];
+    for (kind, build) in [
+        ("log2d", cbs::log_2d_values as fn(f64, usize) -> candle_core::Result<Vec<f64>>),
+        ("gauss2d", cbs::gaussian_2d_values),
+        ("log1d", cbs::log_1d_values),
+    ] {
+        for (sigma, key) in tables[kind].as_object().unwrap() {
+            let want: Vec<f64> = f.golden[key.as_str().unwrap()].flatten_all().unwrap().to_vec1().unwrap();
+            let got = build(sigma.parse().unwrap(), 3).unwrap();
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() < 1e-12, "{kind} sigma {sigma}: {got:?} vs {want:?}");
+            }
+        }
+    }
+    // The stored caption kernel is the 1-D LoG at the fixture's σ (f32).
+    let sigma = f.json["cbs_sigma"]["caption"].as_f64().unwrap();
+    let built = cbs::log_kernel_1d(sigma, 3, 6, &Device::Cpu).unwrap();
+    let stored = f.model.cbs_kernel().unwrap();
+    let diff: f32 = (built - stored).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+    assert!(diff < 1e-6, "stored kernel differs from the formula by {diff}");
+}
