@@ -160,7 +160,8 @@ mod tests {
         (a - b).abs() <= 1.5e-6
     }
 
-    /// SPEC §2.1 table: 2-D LoG and 2-D Gaussian centre / edge / corner.
+    /// SPEC §2.1 table: 2-D LoG and 2-D Gaussian centre / edge / corner (σ = 0.9ⁿ exactly;
+    /// near σ ≈ 0.5 the LoG sum is close to zero, so σ rounded to 6 digits is not enough).
     #[test]
     fn two_d_table() {
         let cases: &[(f64, [f64; 3], Option<[f64; 3]>)] = &[
@@ -172,9 +173,9 @@ mod tests {
             (0.729, [1.801398, 0.041596, -0.241945], None),
             (0.6561, [3.580858, -0.181047, -0.464168], None),
             (0.531441, [5.534956, -0.726021, -0.407718], None),
-            (0.478297, [3.372482, -0.449461, -0.143659], None),
-            (0.430467, [2.159915, -0.246942, -0.043037], None),
-            (0.387420, [1.568144, -0.130688, -0.011348], None),
+            (0.9f64.powi(7), [3.372482, -0.449461, -0.143659], None),
+            (0.9f64.powi(8), [2.159915, -0.246942, -0.043037], None),
+            (0.9f64.powi(9), [1.568144, -0.130688, -0.011348], None),
         ];
         for (sigma, log_cec, gauss_cec) in cases {
             let l = log_2d_values(*sigma, 3).unwrap();
