@@ -1,0 +1,156 @@
+//! `surgscene serve`: load a weights folder and serve it over HTTP and WebSocket (issue #5).
+//! Settings come from `--config FILE.toml`, then `SURGSCENE_*` environment variables, then flags.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::Context;
+
+use crate::engine::model::FrameModel;
+use crate::server::config::{LogFormat, ServerConfig};
+use crate::server::Server;
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// TOML file with any of the settings below (keys as in `ServerConfig`, limits under `[limits]`).
+    #[arg(long, env = "SURGSCENE_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Native weights folder (default: ./weights, else the crate's weights/).
+    #[arg(long, env = "SURGSCENE_WEIGHTS")]
+    pub weights: Option<PathBuf>,
+    /// Address to listen on (default 127.0.0.1:8080).
+    #[arg(long, env = "SURGSCENE_ADDR")]
+    pub addr: Option<SocketAddr>,
+    /// Accepted API key (repeat, or comma-separate in the env var).
+    #[arg(long = "api-key", env = "SURGSCENE_API_KEY", value_delimiter = ',')]
+    pub api_keys: Vec<String>,
+    /// File with one API key per line.
+    #[arg(long, env = "SURGSCENE_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
+    /// Serve a non-loopback address without API keys.
+    #[arg(long, env = "SURGSCENE_INSECURE_NO_AUTH")]
+    pub insecure_no_auth: bool,
+    #[arg(long, env = "SURGSCENE_LOG_FORMAT", value_enum)]
+    pub log_format: Option<LogFormat>,
+    #[arg(long, env = "SURGSCENE_QUEUE_CAPACITY")]
+    pub queue_capacity: Option<usize>,
+    #[arg(long, env = "SURGSCENE_MAX_BATCH")]
+    pub max_batch: Option<usize>,
+    #[arg(long, env = "SURGSCENE_MAX_BATCH_WAIT_MS")]
+    pub max_batch_wait_ms: Option<u64>,
+    #[arg(long, env = "SURGSCENE_WORKERS")]
+    pub workers: Option<usize>,
+    #[arg(long, env = "SURGSCENE_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    #[arg(long, env = "SURGSCENE_REQUEST_TIMEOUT_MS")]
+    pub request_timeout_ms: Option<u64>,
+    #[arg(long, env = "SURGSCENE_PING_INTERVAL_MS")]
+    pub ping_interval_ms: Option<u64>,
+    #[arg(long, env = "SURGSCENE_SHUTDOWN_GRACE_MS")]
+    pub shutdown_grace_ms: Option<u64>,
+    #[arg(long, env = "SURGSCENE_MAX_BODY_BYTES")]
+    pub max_body_bytes: Option<usize>,
+    #[arg(long, env = "SURGSCENE_MAX_IMAGE_WIDTH")]
+    pub max_image_width: Option<u32>,
+    #[arg(long, env = "SURGSCENE_MAX_IMAGE_HEIGHT")]
+    pub max_image_height: Option<u32>,
+    #[arg(long, env = "SURGSCENE_MAX_IMAGE_PIXELS")]
+    pub max_image_pixels: Option<u64>,
+    #[arg(long, env = "SURGSCENE_MAX_BOXES")]
+    pub max_boxes: Option<usize>,
+    #[arg(long, env = "SURGSCENE_MAX_WS_MESSAGE_BYTES")]
+    pub max_ws_message_bytes: Option<usize>,
+    #[arg(long, env = "SURGSCENE_WS_SEND_QUEUE")]
+    pub ws_send_queue: Option<usize>,
+}
+
+impl Args {
+    /// Defaults < config file < env/flags (clap already merged those two).
+    pub fn to_config(&self) -> anyhow::Result<ServerConfig> {
+        let mut c = match &self.config {
+            Some(p) => ServerConfig::from_toml_file(p)?,
+            None => ServerConfig::default(),
+        };
+        macro_rules! set {
+            ($($field:ident => $target:expr),* $(,)?) => { $(if let Some(v) = self.$field.clone() { $target = v; })* };
+        }
+        set!(addr => c.addr, log_format => c.log_format, queue_capacity => c.queue_capacity, max_batch => c.max_batch,
+             max_batch_wait_ms => c.max_batch_wait_ms, workers => c.workers, max_connections => c.max_connections,
+             request_timeout_ms => c.request_timeout_ms, ping_interval_ms => c.ping_interval_ms,
+             shutdown_grace_ms => c.shutdown_grace_ms, max_body_bytes => c.limits.max_body_bytes,
+             max_image_width => c.limits.max_image_width, max_image_height => c.limits.max_image_height,
+             max_image_pixels => c.limits.max_image_pixels, max_boxes => c.limits.max_boxes,
+             max_ws_message_bytes => c.limits.max_ws_message_bytes, ws_send_queue => c.limits.ws_send_queue);
+        if self.weights.is_some() {
+            c.weights = self.weights.clone();
+        }
+        if !self.api_keys.is_empty() {
+            c.api_keys = self.api_keys.clone();
+        }
+        if self.api_keys_file.is_some() {
+            c.api_keys_file = self.api_keys_file.clone();
+        }
+        c.insecure_no_auth |= self.insecure_no_auth;
+        Ok(c)
+    }
+}
+
+/// `weights/` in the current directory, else the one of the source tree this binary was built from.
+pub fn default_weights_dir() -> PathBuf {
+    let local = PathBuf::from("weights");
+    if local.is_dir() {
+        local
+    } else {
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/weights"))
+    }
+}
+
+/// Load the native weights folder at `dir` on the CPU (or the first CUDA device with `--features cuda`).
+pub fn load_model(dir: &Path) -> anyhow::Result<Arc<dyn FrameModel>> {
+    anyhow::bail!("model loading not wired: `surgscene::model::mtl::MtlModel` is not in this build (cannot load {})", dir.display())
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let cfg = args.to_config()?;
+    init_logging(cfg.log_format);
+    let weights = cfg.weights.clone().unwrap_or_else(default_weights_dir);
+    let model = load_model(&weights).with_context(|| format!("loading the model from {}", weights.display()))?;
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        let server = Server::bind(model, cfg).await?;
+        println!("surgscene serving on http://{}", server.local_addr());
+        server.run(shutdown_signal()).await
+    })
+}
+
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,tower_http=info".into());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Json => builder.json().try_init(),
+        LogFormat::Text => builder.try_init(),
+    };
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}

@@ -1,0 +1,68 @@
+//! The worker thread: takes batches from the queue, runs the model, answers each job.
+//! A panic inside the model fails only the frame that caused it: the batch is re-run one
+//! frame at a time to find it, and the thread keeps serving.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use super::batcher::JobQueue;
+use super::model::{FrameInput, FrameModel};
+use super::stats::EngineStats;
+use super::Outcome;
+use crate::model::error::ModelError;
+use crate::protocol::Report;
+
+pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<EngineStats>, max_batch: usize, max_wait: Duration) {
+    while let Some(batch) = queue.next_batch(max_batch, max_wait) {
+        let started = Instant::now();
+        let n = batch.len();
+        let mut replies = Vec::with_capacity(n);
+        let mut inputs = Vec::with_capacity(n);
+        for job in batch {
+            let queue_ms = started.duration_since(job.enqueued).as_secs_f64() * 1e3;
+            replies.push((job.reply, queue_ms));
+            inputs.push(job.input);
+        }
+        stats.batch_sizes.observe(n as f64);
+        let results = infer_isolating_panics(model.as_ref(), &inputs, &stats);
+        for ((reply, queue_ms), result) in replies.into_iter().zip(results) {
+            match &result {
+                Ok(_) => stats.frames_ok.fetch_add(1, Ordering::Relaxed),
+                Err(_) => stats.frames_failed.fetch_add(1, Ordering::Relaxed),
+            };
+            // The receiver may be gone (client disconnected); nothing to do then.
+            let _ = reply.send(Outcome::Done { result, queue_ms, batch_size: n });
+        }
+    }
+}
+
+fn infer_isolating_panics(model: &dyn FrameModel, inputs: &[FrameInput], stats: &EngineStats) -> Vec<Result<Report, ModelError>> {
+    match catch_unwind(AssertUnwindSafe(|| model.infer_batch(inputs))) {
+        Ok(results) if results.len() == inputs.len() => results,
+        Ok(results) => {
+            let msg = format!("model returned {} results for {} frames", results.len(), inputs.len());
+            tracing::error!("{msg}");
+            inputs.iter().map(|_| Err(ModelError::Other(msg.clone()))).collect()
+        }
+        Err(panic) if inputs.len() == 1 => {
+            stats.panics.fetch_add(1, Ordering::Relaxed);
+            vec![Err(panicked(panic))]
+        }
+        Err(_) => {
+            tracing::warn!(frames = inputs.len(), "model panicked on a batch; re-running its frames one by one");
+            inputs.chunks(1).flat_map(|one| infer_isolating_panics(model, one, stats)).collect()
+        }
+    }
+}
+
+fn panicked(payload: Box<dyn std::any::Any + Send>) -> ModelError {
+    let msg = payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "non-string panic payload".into());
+    tracing::error!(panic = %msg, "model panicked on a frame");
+    ModelError::Other(format!("model panicked: {msg}"))
+}

@@ -1,0 +1,109 @@
+//! The path of one frame, shared by `POST /v1/frames` and `/v1/stream`: check and decode off
+//! the async threads, validate the boxes, queue it, and stamp the model's Report with the
+//! server's timings, the model reference and the caller's session/seq.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use axum::body::Bytes;
+
+use super::error::ApiError;
+use super::limits;
+use super::AppState;
+use crate::engine::model::FrameInput;
+use crate::engine::{DropReason, Outcome, StreamKey, SubmitError};
+use crate::model::validate::validate_boxes;
+use crate::protocol::{BoxInput, ModelRef, Report};
+
+/// A frame ready for the engine.
+pub struct Prepared {
+    pub input: FrameInput,
+    pub decode_ms: f64,
+    /// Downscaled JPEG for `watch?frames=1` subscribers, made only when one is listening.
+    pub preview: Option<Bytes>,
+}
+
+/// What became of a frame.
+pub enum Answer {
+    Report(Box<Report>),
+    /// Not run: `superseded`, `overloaded` or `shutting_down`.
+    Dropped(&'static str),
+    Error(ApiError),
+}
+
+/// Check the image header, decode, validate the boxes (and make a preview when asked), on the
+/// blocking pool so a large decode never stalls other connections.
+pub async fn prepare(st: &AppState, image: Bytes, boxes: Vec<BoxInput>, preview_side: Option<u32>) -> Result<Prepared, ApiError> {
+    let limits = st.cfg.limits.clone();
+    let classes = st.engine.info().node_classes.clone();
+    let work = move || -> Result<Prepared, ApiError> {
+        let t0 = Instant::now();
+        let checked = limits::check_image(&image, &limits)?;
+        // Boxes first: cheaper than decoding, and a bad box makes the decode wasted work.
+        validate_boxes(&boxes, checked.width, checked.height, &classes, limits.max_boxes)?;
+        let rgb = limits::decode(&checked, &limits)?;
+        let preview = preview_side.map(|side| encode_preview(&rgb, side)).transpose()?;
+        Ok(Prepared { input: FrameInput { image: rgb, boxes }, decode_ms: t0.elapsed().as_secs_f64() * 1e3, preview })
+    };
+    tokio::task::spawn_blocking(work)
+        .await
+        .map_err(|e| ApiError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("decoder task failed: {e}")))?
+}
+
+fn encode_preview(rgb: &image::RgbImage, side: u32) -> Result<Bytes, ApiError> {
+    let (w, h) = rgb.dimensions();
+    let scale = (side as f64 / w.max(h) as f64).min(1.0);
+    let (tw, th) = (((w as f64 * scale).round() as u32).max(1), ((h as f64 * scale).round() as u32).max(1));
+    let small = image::imageops::thumbnail(rgb, tw, th);
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 75)
+        .encode_image(&small)
+        .map_err(|e| ApiError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("preview encoding failed: {e}")))?;
+    Ok(Bytes::from(out))
+}
+
+/// Queue a prepared frame; Err is the immediate answer (overloaded / shutting down).
+pub fn submit(st: &AppState, input: FrameInput, stream: Option<StreamKey>) -> Result<tokio::sync::oneshot::Receiver<Outcome>, Answer> {
+    st.engine.submit(input, stream).map_err(|e| match e {
+        SubmitError::Overloaded => Answer::Dropped("overloaded"),
+        SubmitError::ShuttingDown => Answer::Dropped("shutting_down"),
+    })
+}
+
+/// Identifies the frame in the answer.
+pub struct Stamp {
+    pub received: Instant,
+    pub decode_ms: f64,
+    pub session: Option<String>,
+    pub seq: Option<i64>,
+}
+
+/// Wait for the engine's outcome and turn it into an Answer; counts metrics.
+pub async fn await_outcome(st: &AppState, rx: tokio::sync::oneshot::Receiver<Outcome>, stamp: Stamp) -> Answer {
+    let answer = match rx.await {
+        Ok(Outcome::Done { result: Ok(report), queue_ms, .. }) => Answer::Report(Box::new(finish(st, report, queue_ms, stamp))),
+        Ok(Outcome::Done { result: Err(e), .. }) => Answer::Error(e.into()),
+        Ok(Outcome::Dropped(DropReason::Superseded)) => Answer::Dropped("superseded"),
+        // The engine went away with the frame queued: only happens while shutting down.
+        Err(_) => Answer::Dropped("shutting_down"),
+    };
+    if let Answer::Dropped(reason) = &answer {
+        st.metrics.count_dropped(reason);
+    }
+    answer
+}
+
+fn finish(st: &AppState, mut report: Report, queue_ms: f64, stamp: Stamp) -> Report {
+    let timings: &mut BTreeMap<String, f64> = &mut report.timings_ms;
+    timings.insert("decode".into(), stamp.decode_ms);
+    timings.insert("queue".into(), queue_ms);
+    timings.insert("total".into(), stamp.received.elapsed().as_secs_f64() * 1e3);
+    if report.model.is_none() {
+        let info = st.engine.info();
+        report.model = Some(ModelRef { name: info.name.clone(), weights_hash: info.weights_hash.clone() });
+    }
+    report.session = stamp.session;
+    report.seq = stamp.seq;
+    st.metrics.observe_timings(&report.timings_ms);
+    report
+}
