@@ -120,13 +120,25 @@ mod tests {
         out
     }
 
+    fn crc32(data: &[u8]) -> u32 {
+        let mut c = 0xFFFF_FFFFu32;
+        for &b in data {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+            }
+        }
+        !c
+    }
+
     #[test]
     fn a_png_bomb_is_refused_from_its_header() {
         let mut bytes = png(4, 4);
-        // IHDR width/height live at bytes 16..24; claim 100000×100000 (the CRC is now wrong,
-        // which matters not: the check must refuse it before anything reads further).
+        // IHDR width/height live at bytes 16..24; claim 100000×100000 and fix the chunk CRC.
         bytes[16..20].copy_from_slice(&100_000u32.to_be_bytes());
         bytes[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let crc = crc32(&bytes[12..29]);
+        bytes[29..33].copy_from_slice(&crc.to_be_bytes());
         let e = check_image(&bytes, &Limits::default()).err().expect("refused");
         assert_eq!((e.status, e.code), (StatusCode::PAYLOAD_TOO_LARGE, "image_too_large"));
     }

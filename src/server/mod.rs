@@ -25,6 +25,7 @@ use axum::http::{HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
+use axum::serve::ListenerExt;
 use axum::Router;
 use tokio::sync::{watch as watch_channel, Semaphore};
 use tower_http::request_id::{MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer};
@@ -184,6 +185,10 @@ impl Server {
             tracing::info!("shutdown requested: draining");
             shutdown_tx.send_replace(true);
         };
+        // No Nagle: a frame header and its image, or consecutive reports, must not wait for ACKs.
+        let listener = listener.tap_io(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
         axum::serve(listener, app).with_graceful_shutdown(signal).await?;
         let grace = Duration::from_millis(state.cfg.shutdown_grace_ms);
         if tokio::time::timeout(grace, state.sockets.wait_idle()).await.is_err() {
