@@ -21,6 +21,8 @@ pub const CLOSE_TOO_BIG: u16 = 1009;
 
 /// How long a closing writer tries to get its close frame out to a peer that is not reading.
 const CLOSE_FLUSH_GRACE: Duration = Duration::from_secs(5);
+/// How long to wait for the peer's close reply after ours.
+const CLOSE_HANDSHAKE_GRACE: Duration = Duration::from_secs(2);
 
 pub fn close_message(code: u16, reason: &str) -> Message {
     Message::Close(Some(CloseFrame { code, reason: reason.to_string().into() }))
@@ -69,13 +71,24 @@ impl Outbox {
         self.dead.load(Ordering::Relaxed) || self.tx.is_closed()
     }
 
-    /// Let the writer flush what is queued (a close frame last, if one was sent) and end.
-    pub async fn finish(self) {
+    /// Let the writer flush what is queued (a close frame last, if one was sent) and end, then
+    /// wait briefly for the peer's close reply before the TCP connection goes: closing at once
+    /// would make the peer's next write (a pong, its close reply) fail before it has read our
+    /// close frame.
+    pub async fn finish(self, mut inbound: SplitStream<WebSocket>) {
         drop(self.tx);
         let mut writer = self.writer;
         if tokio::time::timeout(CLOSE_FLUSH_GRACE, &mut writer).await.is_err() {
             writer.abort();
         }
+        let _ = tokio::time::timeout(CLOSE_HANDSHAKE_GRACE, async {
+            while let Some(Ok(m)) = inbound.next().await {
+                if matches!(m, Message::Close(_)) {
+                    break;
+                }
+            }
+        })
+        .await;
     }
 }
 

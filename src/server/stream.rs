@@ -115,7 +115,7 @@ impl Connection {
                         break Some((CLOSE_TOO_BIG, format!("message larger than {max} bytes")));
                     }
                     // The peer closed or the connection broke: nobody to answer.
-                    Some(Err(_)) | None => { out.finish().await; return; }
+                    Some(Err(_)) | None => { out.finish(inbound).await; return; }
                 },
                 _ = ping.tick() => {
                     if last_heard.elapsed() > 3 * ping_every {
@@ -150,7 +150,7 @@ impl Connection {
                 let _ = out.send(close_message(code, &reason));
             }
         }
-        out.finish().await;
+        out.finish(inbound).await;
     }
 
     async fn handle(&mut self, msg: Message, out: &Outbox) -> Flow {

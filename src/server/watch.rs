@@ -165,5 +165,5 @@ async fn run_watch(st: AppState, socket: WebSocket, session: String, frames: boo
     }
     sub.rx = Some(rx);
     drop(sub);
-    out.finish().await;
+    out.finish(inbound).await;
 }
