@@ -96,10 +96,11 @@ impl Args {
     }
 }
 
-/// `weights/` in the current directory, else the one of the source tree this binary was built from.
+/// `weights/` in the current directory if it holds a model, else the one of the source tree this
+/// binary was built from.
 pub fn default_weights_dir() -> PathBuf {
     let local = PathBuf::from("weights");
-    if local.is_dir() {
+    if local.join("config.json").exists() {
         local
     } else {
         PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/weights"))
