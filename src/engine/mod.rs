@@ -137,3 +137,105 @@ impl Drop for Engine {
         self.queue.close();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::protocol::BoxInput;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// Echoes the frame width as the caption; blocks each batch until `gate` allows.
+    struct Echo {
+        gate: Mutex<std::sync::mpsc::Receiver<()>>,
+        batches: Mutex<Vec<usize>>,
+        calls: AtomicUsize,
+    }
+
+    impl FrameModel for Echo {
+        fn info(&self) -> ModelInfo {
+            ModelInfo { name: "echo".into(), variant: "frame".into(), node_classes: vec![], interactions: vec![], vocab_size: 0, weights_hash: String::new(), caption_regions: 6 }
+        }
+        fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {
+            self.calls.fetch_add(1, Ordering::SeqCst);
+            let _ = self.gate.lock().unwrap().recv();
+            self.batches.lock().unwrap().push(frames.len());
+            frames
+                .iter()
+                .map(|f| {
+                    if f.image.width() == 13 {
+                        panic!("unlucky frame");
+                    }
+                    Ok(Report { nodes: vec![], edges: vec![], caption: f.image.width().to_string(), timings_ms: Default::default(), notes: vec![], model: None, session: None, seq: None })
+                })
+                .collect()
+        }
+    }
+
+    fn frame(w: u32) -> FrameInput {
+        FrameInput { image: image::RgbImage::new(w, 1), boxes: vec![BoxInput { label: "kidney".into(), bbox: [0.0; 4] }] }
+    }
+
+    fn caption(rx: oneshot::Receiver<Outcome>) -> Result<String, String> {
+        match rx.blocking_recv().unwrap() {
+            Outcome::Done { result: Ok(r), .. } => Ok(r.caption),
+            Outcome::Done { result: Err(e), .. } => Err(e.to_string()),
+            Outcome::Dropped(d) => Err(format!("{d:?}")),
+        }
+    }
+
+    fn start(capacity: usize, max_batch: usize) -> (Engine, std::sync::mpsc::Sender<()>, Arc<Echo>) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let model = Arc::new(Echo { gate: Mutex::new(rx), batches: Mutex::default(), calls: AtomicUsize::new(0) });
+        let cfg = EngineConfig { queue_capacity: capacity, max_batch, max_batch_wait: Duration::from_millis(1), workers: 1 };
+        (Engine::start(model.clone(), &cfg).unwrap(), tx, model)
+    }
+
+    fn wait_for_calls(m: &Echo, n: usize) {
+        while m.calls.load(Ordering::SeqCst) < n {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    #[test]
+    fn newest_frame_of_a_stream_replaces_its_queued_one_and_a_full_queue_refuses() {
+        let (engine, gate, model) = start(2, 8);
+        let running = engine.submit(frame(1), Some(7)).unwrap();
+        wait_for_calls(&model, 1); // frame 1 is inside the model now
+        let stale = engine.submit(frame(2), Some(7)).unwrap();
+        let other = engine.submit(frame(3), Some(8)).unwrap();
+        let newest = engine.submit(frame(4), Some(7)).unwrap();
+        assert_eq!(engine.queue_depth(), 2, "the replacement took the stale frame's slot");
+        assert_eq!(engine.submit(frame(5), None).err(), Some(SubmitError::Overloaded));
+        assert_eq!(caption(stale), Err("Superseded".into()));
+        gate.send(()).unwrap();
+        gate.send(()).unwrap();
+        assert_eq!(caption(running).unwrap(), "1");
+        assert_eq!(caption(other).unwrap(), "3");
+        assert_eq!(caption(newest).unwrap(), "4");
+        assert_eq!(*model.batches.lock().unwrap(), vec![1, 2], "the two queued frames ran as one batch");
+    }
+
+    #[test]
+    fn a_panicking_frame_fails_alone_and_shutdown_drains_the_queue() {
+        let (engine, gate, model) = start(8, 8);
+        let first = engine.submit(frame(1), None).unwrap();
+        wait_for_calls(&model, 1);
+        let queued: Vec<_> = [12, 13, 14].into_iter().map(|w| engine.submit(frame(w), None).unwrap()).collect();
+        for _ in 0..8 {
+            gate.send(()).unwrap();
+        }
+        let stopper = std::thread::spawn(move || {
+            engine.shutdown();
+            assert_eq!(engine.submit(frame(1), None).err(), Some(SubmitError::ShuttingDown));
+        });
+        assert_eq!(caption(first).unwrap(), "1");
+        let got: Vec<_> = queued.into_iter().map(caption).collect();
+        assert_eq!(got[0].as_deref(), Ok("12"));
+        assert!(got[1].as_ref().unwrap_err().contains("panicked: unlucky frame"), "{:?}", got[1]);
+        assert_eq!(got[2].as_deref(), Ok("14"));
+        stopper.join().unwrap();
+        // The first frame alone, the batch of three (panics), then each of the three alone.
+        assert_eq!(model.calls.load(Ordering::SeqCst), 1 + 1 + 3);
+        assert_eq!(*model.batches.lock().unwrap(), vec![1, 3, 1, 1, 1]);
+    }
+}
