@@ -291,6 +291,16 @@ async fn a_full_queue_answers_429_at_once() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_over_the_deadline_gets_408() {
+    let cfg = ServerConfig { request_timeout_ms: 100, ..test_config() };
+    let srv = start_server(Arc::new(TestModel::new(Duration::from_millis(400))), cfg).await;
+    let t = std::time::Instant::now();
+    let r = reqwest::Client::new().post(srv.url("/v1/frames")).multipart(form(png(64, 48), &boxes())).send().await.unwrap();
+    assert_eq!(r.status(), 408);
+    assert!(t.elapsed() < Duration::from_millis(350));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn api_keys_guard_http_and_websockets() {
     let cfg = ServerConfig { api_keys: vec!["sekret".into()], ..test_config() };
     let srv = start_server(Arc::new(TestModel::instant()), cfg).await;

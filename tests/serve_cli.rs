@@ -1,0 +1,51 @@
+//! `surgscene serve` settings: defaults < TOML file < environment < flags, and start-up failures.
+
+use clap::Parser;
+use surgscene::cli::{Cli, Command};
+
+fn config(args: &[&str]) -> anyhow::Result<surgscene::server::ServerConfig> {
+    let cli = Cli::try_parse_from(std::iter::once("surgscene").chain(std::iter::once("serve")).chain(args.iter().copied()))?;
+    let Command::Serve(a) = cli.command else { panic!("not serve") };
+    a.to_config()
+}
+
+#[test]
+fn file_env_and_flags_layer_in_that_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("serve.toml");
+    std::fs::write(&path, "addr = \"127.0.0.1:9000\"\nmax_batch = 5\nqueue_capacity = 7\n[limits]\nmax_boxes = 12\n").unwrap();
+    let p = path.to_str().unwrap();
+
+    let c = config(&["--config", p]).unwrap();
+    assert_eq!((c.addr.port(), c.max_batch, c.queue_capacity, c.limits.max_boxes), (9000, 5, 7, 12));
+    assert_eq!(c.limits.max_image_width, 4096, "unset keys keep their defaults");
+
+    // SAFETY-free in edition 2021; no other test in this binary reads this variable.
+    std::env::set_var("SURGSCENE_QUEUE_CAPACITY", "9");
+    let c = config(&["--config", p, "--max-batch", "2", "--max-boxes", "3"]).unwrap();
+    std::env::remove_var("SURGSCENE_QUEUE_CAPACITY");
+    assert_eq!((c.max_batch, c.queue_capacity, c.limits.max_boxes), (2, 9, 3));
+
+    std::fs::write(&path, "max_bach = 5\n").unwrap();
+    let err = config(&["--config", p]).unwrap_err().to_string();
+    assert!(err.contains("max_bach") && err.contains("serve.toml"), "{err}");
+}
+
+#[test]
+fn defaults_are_loopback_and_safe() {
+    let c = config(&[]).unwrap();
+    assert!(c.addr.ip().is_loopback());
+    assert_eq!(c.addr.port(), 8080);
+    assert!(c.api_keys.is_empty() && !c.insecure_no_auth);
+}
+
+#[test]
+fn a_missing_weights_folder_fails_at_start_up_naming_it() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_surgscene"))
+        .args(["serve", "--weights", "/nonexistent/weights-dir", "--addr", "127.0.0.1:0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/weights-dir"), "{err}");
+}
