@@ -36,7 +36,7 @@ pub struct EngineConfig {
 
 impl Default for EngineConfig {
     fn default() -> Self {
-        Self { queue_capacity: 64, max_batch: 8, max_batch_wait: Duration::from_millis(2), workers: 1 }
+        Self { queue_capacity: 64, max_batch: 8, max_batch_wait: Duration::ZERO, workers: 1 }
     }
 }
 

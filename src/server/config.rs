@@ -34,6 +34,9 @@ pub struct ServerConfig {
     /// Frames waiting for the model, all clients together; beyond it: 429 / `dropped: overloaded`.
     pub queue_capacity: usize,
     pub max_batch: usize,
+    /// How long a worker holding one frame waits for more before running. 0 (default): run what
+    /// is queued as soon as the worker is free; batches still form under load, while frames
+    /// pile up behind a running batch, and a lone stream pays no latency for them.
     pub max_batch_wait_ms: u64,
     /// Engine threads, each running batches on the shared model.
     pub workers: usize,
@@ -61,7 +64,7 @@ impl Default for ServerConfig {
             log_format: LogFormat::Text,
             queue_capacity: 64,
             max_batch: 8,
-            max_batch_wait_ms: 2,
+            max_batch_wait_ms: 0,
             workers: 1,
             max_connections: 256,
             request_timeout_ms: 30_000,
