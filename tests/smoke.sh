@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Smoke test of a built server: runs the curl examples of proto/README.md against it.
+#   tests/smoke.sh path/to/surgscene path/to/weights-dir
+# Starts `surgscene serve` on a free loopback port, checks every route and one bad request,
+# then sends SIGTERM and expects a clean exit. Needs curl. Frames stay in a temp dir.
+set -euo pipefail
+
+BIN=${1:?usage: tests/smoke.sh BIN WEIGHTS_DIR}
+WEIGHTS=${2:?usage: tests/smoke.sh BIN WEIGHTS_DIR}
+WORK=$(mktemp -d)
+trap 'kill "$PID" 2>/dev/null || true; rm -rf "$WORK"' EXIT
+
+# A 64x48 gradient PNG and its boxes (tissue first).
+echo 'iVBORw0KGgoAAAANSUhEUgAAAEAAAAAwCAIAAAAuKetIAAAGkElEQVRoBQ3BkXMQABjA0ffd/SbJJJlMJkkySZLJJEmSSZIkSTLp7rskmUySySRJkiRJkiSZJEmS9E/Ue7P+i4iIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiGj2ABERERERERERERERERERERERERERERERERERERERERHN3kNEREREREREREREREREREREREREREREREREREREREREs4eIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIaPY+IiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIpo9QkRERERERERERERERERERERERERERERERERERERERESzx4iIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIho9gQRERERERERERERERERERERERERERERERERERERERERzT5ARERERERERERERERERERERERERERERERERERERERERLMPEREREREREREREREREREREREREREREREREREREREREdHsKSIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiKafYSIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIZh8jIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiotkzRERERERERERERERERERERERERERERERERERERERERDR7joiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIhmnyAiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiKi2aeIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIaPYZIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIpq9QERERERERERERERERERERERERERERERERERERERERESzzxERERERERERERERERERERERERERERERERERERERERHR7AtERERERERERERERERERERERERERERERERERERERERENPsSEREREREREREREREREREREREREREREREREREREREREc2+QkRERERERERERERERERERERERERERERERERERERERESzrxERERERERERERERERERERERERERERERERERERERERHR7CUiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIimn2DiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiGbfIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIqLZd4iIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIho9goRERERERERERERERERERERERERERERERERERERERERzV4jIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiotn3iIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiGj2BhERERERERERERERERERERERERERERERERERERERERHN3iIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiKi2Q+IiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIaPYjIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIpr9hIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIhmPyMiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiKi2S+IiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIaPYrIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIpr9hoiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIhmvyMiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiKi2R+IiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIiIaPYOEREREREREREREREREREREREREREREREREREREREREc3+RERERERERERERERERERERERERERERERERERERERERESzvxARERERERERERERERERERERERERERERERERERERERHR7G9ERERERERERERERERERERERERERERERERERERERERENPsHEREREREREREREREREREREREREREREREREREREREREc3+RURERERERERERERERERERERERERERERERERERERERET/AMCMXXmylCf/AAAAAElFTkSuQmCC' | base64 -d > "$WORK/frame.png"
+cat > "$WORK/boxes.json" <<'JSON'
+[{"label": "kidney", "box": [0, 0, 63, 47]},
+ {"label": "bipolar_forceps", "box": [5, 5, 30, 40]}]
+JSON
+
+"$BIN" serve --weights "$WEIGHTS" --addr 127.0.0.1:0 > "$WORK/out.log" 2> "$WORK/err.log" &
+PID=$!
+for _ in $(seq 1 600); do
+    grep -q 'serving on' "$WORK/out.log" 2>/dev/null && break
+    kill -0 "$PID" 2>/dev/null || { echo "server exited:"; cat "$WORK/err.log"; exit 1; }
+    sleep 0.1
+done
+URL=$(sed -n 's/.*serving on \(http:[^ ]*\).*/\1/p' "$WORK/out.log")
+[ -n "$URL" ] || { echo "server did not start"; cat "$WORK/err.log"; exit 1; }
+echo "server at $URL"
+
+fail() { echo "FAIL: $*"; exit 1; }
+cd "$WORK"
+
+curl -fsS "$URL/healthz" | grep -q '"ok"' || fail healthz
+curl -fsS "$URL/readyz" | grep -q '"ready"' || fail readyz
+curl -fsS "$URL/v1/model" | grep -q '"node_classes"' || fail /v1/model
+curl -fsS "$URL/openapi.json" | grep -q '"openapi"' || fail /openapi.json
+
+# The README examples, as written.
+curl -fsS -F image=@frame.png -F boxes=@boxes.json "$URL/v1/frames" > multipart.json || fail "multipart frame"
+grep -q '"caption"' multipart.json || fail "multipart frame: no caption in $(cat multipart.json)"
+curl -fsS -H 'Content-Type: application/json' \
+     -d "{\"image\": \"$(base64 -w0 frame.png)\", \"boxes\": $(cat boxes.json), \"seq\": 7}" \
+     "$URL/v1/frames" > json.json || fail "JSON frame"
+grep -q '"seq":7' json.json || fail "JSON frame: seq not echoed in $(cat json.json)"
+
+# A documented error.
+code=$(curl -sS -o bad.json -w '%{http_code}' -F image=@frame.png \
+     -F 'boxes=[{"label":"kidney","box":[0,0,99,47]}]' "$URL/v1/frames")
+[ "$code" = 422 ] && grep -q '"field":"boxes\[0\].box"' bad.json || fail "out-of-frame box: $code $(cat bad.json)"
+
+curl -fsS "$URL/metrics" | grep -q 'surgscene_frames_processed_total{result="ok"} 2' || fail metrics
+
+kill -TERM "$PID"
+wait "$PID" || fail "server exited with $? after SIGTERM"
+echo "smoke test passed"
