@@ -328,3 +328,23 @@ async fn shutdown_finishes_queued_frames_then_closes_1001() {
     assert!(t.elapsed() < Duration::from_secs(3), "drained promptly ({:?})", t.elapsed());
     assert!(reqwest::get(srv.url("/healthz")).await.is_err(), "no longer accepting");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_connection_limit_refuses_with_503_and_frees_on_close() {
+    let cfg = ServerConfig { max_connections: 2, ..test_config() };
+    let srv = start_server(Arc::new(TestModel::instant()), cfg).await;
+    let (mut a, _) = stream_connect(&srv, json!({"type": "hello"})).await;
+    let _b = connect(&srv.ws_url("/v1/sessions/z/watch")).await.unwrap();
+    match connect(&srv.ws_url("/v1/stream")).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => assert_eq!(resp.status(), 503),
+        other => panic!("expected 503, got {:?}", other.map(|_| ())),
+    }
+    assert_eq!(reqwest::get(srv.url("/v1/model")).await.unwrap().status(), 503);
+    assert_eq!(reqwest::get(srv.url("/healthz")).await.unwrap().status(), 200, "probes bypass the limit");
+    a.close(None).await.unwrap();
+    let t = Instant::now();
+    while connect(&srv.ws_url("/v1/stream")).await.is_err() {
+        assert!(t.elapsed() < Duration::from_secs(3), "the closed socket's slot was never freed");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}

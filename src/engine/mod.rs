@@ -51,7 +51,8 @@ pub enum DropReason {
 #[derive(Debug)]
 pub enum Outcome {
     Done {
-        result: Result<Report, ModelError>,
+        /// Boxed: a Report is large next to `Dropped`, and outcomes travel through channels.
+        result: Result<Box<Report>, ModelError>,
         /// Time between submission and the start of its batch.
         queue_ms: f64,
         batch_size: usize,

@@ -33,7 +33,7 @@ pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<E
                 Err(_) => stats.frames_failed.fetch_add(1, Ordering::Relaxed),
             };
             // The receiver may be gone (client disconnected); nothing to do then.
-            let _ = reply.send(Outcome::Done { result, queue_ms, batch_size: n });
+            let _ = reply.send(Outcome::Done { result: result.map(Box::new), queue_ms, batch_size: n });
         }
     }
 }

@@ -35,8 +35,10 @@ pub fn resolve(cfg: &ServerConfig) -> anyhow::Result<Option<ApiKeys>> {
     let mut keys: Vec<String> = cfg.api_keys.iter().map(|k| k.trim().to_string()).filter(|k| !k.is_empty()).collect();
     if let Some(path) = &cfg.api_keys_file {
         let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading API keys file {}: {e}", path.display()))?;
+        let before = keys.len();
         keys.extend(text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).map(String::from));
-        if keys.is_empty() {
+        if keys.len() == before {
+            // An empty keys file is a deployment mistake, not a request to run open.
             anyhow::bail!("API keys file {} holds no key", path.display());
         }
     }
@@ -71,4 +73,37 @@ pub async fn require_key(State(st): State<AppState>, req: Request, next: Next) -
         }
     }
     next.run(req).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_come_from_flags_and_file_and_compare_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("keys");
+        std::fs::write(&file, "# ops team\nalpha\n\n  beta  \n").unwrap();
+        let cfg = ServerConfig { api_keys: vec!["gamma".into()], api_keys_file: Some(file.clone()), ..ServerConfig::default() };
+        let keys = resolve(&cfg).unwrap().expect("keys");
+        for k in ["alpha", "beta", "gamma"] {
+            assert!(keys.accepts(k), "{k}");
+        }
+        for k in ["", "alph", "alphaa", "# ops team", "Alpha"] {
+            assert!(!keys.accepts(k), "{k:?}");
+        }
+        std::fs::write(&file, "# nothing\n").unwrap();
+        let err = resolve(&ServerConfig { api_keys_file: Some(file), ..ServerConfig::default() }).unwrap_err();
+        assert!(err.to_string().contains("holds no key"), "{err}");
+    }
+
+    #[test]
+    fn bearer_parsing() {
+        let mut h = HeaderMap::new();
+        assert_eq!(bearer(&h), None);
+        h.insert(header::AUTHORIZATION, "Bearer  k1 ".parse().unwrap());
+        assert_eq!(bearer(&h), Some("k1"));
+        h.insert(header::AUTHORIZATION, "Basic k1".parse().unwrap());
+        assert_eq!(bearer(&h), None);
+    }
 }

@@ -114,9 +114,21 @@ async fn not_found() -> ApiError {
     ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route")
 }
 
+/// Probes and metrics stay reachable when the server is full: that is when they matter.
 async fn limit_connections(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    if matches!(req.uri().path(), "/healthz" | "/readyz" | "/metrics") {
+        return next.run(req).await;
+    }
     match st.connections.clone().try_acquire_owned() {
-        Ok(_permit) => next.run(req).await,
+        Ok(permit) => {
+            // A WebSocket handler takes this permit over for the socket's lifetime.
+            let slot = socket::ConnPermit::new(permit);
+            let mut req = req;
+            req.extensions_mut().insert(slot.clone());
+            let resp = next.run(req).await;
+            drop(slot);
+            resp
+        }
         Err(_) => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "too_many_connections", "connection limit reached").into_response(),
     }
 }

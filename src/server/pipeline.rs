@@ -81,7 +81,7 @@ pub struct Stamp {
 /// Wait for the engine's outcome and turn it into an Answer; counts metrics.
 pub async fn await_outcome(st: &AppState, rx: tokio::sync::oneshot::Receiver<Outcome>, stamp: Stamp) -> Answer {
     let answer = match rx.await {
-        Ok(Outcome::Done { result: Ok(report), queue_ms, .. }) => Answer::Report(Box::new(finish(st, report, queue_ms, stamp))),
+        Ok(Outcome::Done { result: Ok(report), queue_ms, .. }) => Answer::Report(Box::new(finish(st, *report, queue_ms, stamp))),
         Ok(Outcome::Done { result: Err(e), .. }) => Answer::Error(e.into()),
         Ok(Outcome::Dropped(DropReason::Superseded)) => Answer::Dropped("superseded"),
         // The engine went away with the frame queued: only happens while shutting down.

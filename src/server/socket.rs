@@ -142,6 +142,20 @@ impl Tracker {
     }
 }
 
+/// The connection-limit permit of an HTTP request, in its extensions, so that a WebSocket
+/// upgrade can keep it for the socket's lifetime instead of counting twice.
+#[derive(Clone)]
+pub struct ConnPermit(Arc<std::sync::Mutex<Option<OwnedSemaphorePermit>>>);
+
+impl ConnPermit {
+    pub fn new(p: OwnedSemaphorePermit) -> Self {
+        Self(Arc::new(std::sync::Mutex::new(Some(p))))
+    }
+    pub fn take(&self) -> Option<OwnedSemaphorePermit> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).take()
+    }
+}
+
 /// Held for a socket's lifetime: a connection-limit permit plus a tracker count.
 pub struct SocketGuard {
     _permit: OwnedSemaphorePermit,
@@ -149,8 +163,12 @@ pub struct SocketGuard {
 }
 
 impl SocketGuard {
-    pub fn acquire(st: &AppState) -> Option<SocketGuard> {
-        let permit = st.connections.clone().try_acquire_owned().ok()?;
+    /// Keep the request's permit, or take a fresh one (None when the server is full).
+    pub fn acquire(st: &AppState, request_permit: Option<&ConnPermit>) -> Option<SocketGuard> {
+        let permit = match request_permit.and_then(ConnPermit::take) {
+            Some(p) => p,
+            None => st.connections.clone().try_acquire_owned().ok()?,
+        };
         st.sockets.open.fetch_add(1, Ordering::SeqCst);
         st.metrics.open_sockets.fetch_add(1, Ordering::Relaxed);
         Some(SocketGuard { _permit: permit, st: st.clone() })

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use axum::body::Bytes;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
+use axum::Extension;
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use base64::Engine as _;
@@ -23,7 +24,7 @@ use serde::Deserialize;
 use super::error::ApiError;
 use super::messages::{error_text, ClientMessage, ServerMessage};
 use super::pipeline::{self, Answer, Stamp};
-use super::socket::{close_message, is_too_big, Outbox, SocketGuard, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
+use super::socket::{close_message, ConnPermit, is_too_big, Outbox, SocketGuard, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
 use super::watch::WatchEvent;
 use super::AppState;
 use crate::engine::StreamKey;
@@ -36,7 +37,13 @@ pub struct StreamQuery {
     session: Option<String>,
 }
 
-pub async fn stream_ws(State(st): State<AppState>, Query(q): Query<StreamQuery>, headers: HeaderMap, ws: WebSocketUpgrade) -> Response {
+pub async fn stream_ws(
+    State(st): State<AppState>,
+    Query(q): Query<StreamQuery>,
+    headers: HeaderMap,
+    permit: Option<Extension<ConnPermit>>,
+    ws: WebSocketUpgrade,
+) -> Response {
     // A bad key in the header is refused before the upgrade; no header means the key must come
     // in `hello` (browsers).
     let authed = match (&st.auth, super::auth::bearer(&headers)) {
@@ -48,7 +55,7 @@ pub async fn stream_ws(State(st): State<AppState>, Query(q): Query<StreamQuery>,
     if st.is_shutting_down() {
         return ApiError::shutting_down().into_response();
     }
-    let Some(guard) = SocketGuard::acquire(&st) else {
+    let Some(guard) = SocketGuard::acquire(&st, permit.as_ref().map(|p| &p.0)) else {
         return ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "too_many_connections", "connection limit reached").into_response();
     };
     let max = st.cfg.limits.max_ws_message_bytes;

@@ -10,6 +10,7 @@ use std::sync::{Arc, Mutex};
 use axum::body::Bytes;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Path, Query, State};
+use axum::Extension;
 use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
 use futures::StreamExt;
@@ -17,7 +18,7 @@ use serde::Deserialize;
 use tokio::sync::broadcast;
 
 use super::error::ApiError;
-use super::socket::{close_message, Outbox, SocketGuard, CLOSE_GOING_AWAY};
+use super::socket::{close_message, ConnPermit, Outbox, SocketGuard, CLOSE_GOING_AWAY};
 use super::AppState;
 
 /// Events buffered per watcher before it counts as lagging.
@@ -106,13 +107,14 @@ pub async fn watch_ws(
     Path(session): Path<String>,
     Query(q): Query<WatchQuery>,
     headers: HeaderMap,
+    permit: Option<Extension<ConnPermit>>,
     ws: WebSocketUpgrade,
 ) -> Response {
     if !watch_authorized(&st, &headers, q.token.as_deref()) {
         return ApiError::unauthorized().into_response();
     }
     let frames = matches!(q.frames.as_deref(), Some("1" | "true" | "yes"));
-    let Some(guard) = SocketGuard::acquire(&st) else {
+    let Some(guard) = SocketGuard::acquire(&st, permit.as_ref().map(|p| &p.0)) else {
         return ApiError::new(axum::http::StatusCode::SERVICE_UNAVAILABLE, "too_many_connections", "connection limit reached").into_response();
     };
     let max = st.cfg.limits.max_ws_message_bytes;
