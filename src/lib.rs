@@ -13,5 +13,6 @@ pub mod eval;
 pub mod labels;
 pub mod model;
 pub mod protocol;
+pub mod server;
 pub mod train;
 pub mod weights;

@@ -8,6 +8,7 @@ pub mod eval;
 pub mod infer;
 pub mod init;
 pub mod score;
+pub mod serve;
 pub mod synth;
 pub mod train;
 
@@ -20,6 +21,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Serve a model over HTTP and WebSocket (the default: `weights/`).
+    Serve(serve::Args),
     /// Run the model on one frame and print its report.
     Infer(infer::Args),
     /// Write a randomly initialised model (reference initialisation) as a weights folder.
@@ -41,6 +44,7 @@ pub enum Command {
 /// Run a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Serve(args) => serve::run(args),
         Command::Infer(a) => infer::run(a),
         Command::Init(a) => init::run(a),
         Command::Convert(a) => convert::run(a),
