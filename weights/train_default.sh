@@ -21,7 +21,7 @@ log() { echo "[$(date -u +%H:%M:%S)] $*"; }
 # 3. CICL extractor: period 0 = source classes 0-8 (SD train), period 1 = novel 9-10 (TD train).
 log "extractor"
 $S train extractor --init init --data sd --split sd-train --novel-data td --novel-split td-train \
-    --epochs 3 --ft-epochs 1 --batch 8 --lr 1e-3 --seed 1 --out ext --quiet
+    --every 4 --epochs 3 --ft-epochs 1 --batch 8 --lr 1e-3 --seed 1 --out ext --quiet
 
 # 4. STL heads on the frozen extractor, source domain (D1 for the graph).
 log "caption (SD)"

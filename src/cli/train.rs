@@ -64,6 +64,10 @@ pub struct Common {
     /// Use at most this many training frames (quick runs, tests).
     #[arg(long)]
     pub max_frames: Option<usize>,
+    /// Keep every N-th frame of the training split (consecutive video frames are near
+    /// duplicates; subsampling trades little signal for a lot of time).
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
     /// Use at most this many validation frames.
     #[arg(long)]
     pub max_val_frames: Option<usize>,
@@ -234,8 +238,16 @@ pub fn device(name: &str) -> anyhow::Result<Device> {
 
 /// Open a split and prepare its frames for `model`'s extractor.
 pub fn load_frames(root: &Path, split: &str, model: &MtlModel, limit: Option<usize>) -> anyhow::Result<Vec<TrainFrame>> {
+    load_frames_every(root, split, model, limit, 1)
+}
+
+/// Like [`load_frames`], keeping every `every`-th frame.
+pub fn load_frames_every(root: &Path, split: &str, model: &MtlModel, limit: Option<usize>, every: usize) -> anyhow::Result<Vec<TrainFrame>> {
     let split = Split::parse(split)?;
-    let ds = Dataset::open(root, &split).with_context(|| format!("{}: cannot open split {}", root.display(), split.name()))?;
+    let mut ds = Dataset::open(root, &split).with_context(|| format!("{}: cannot open split {}", root.display(), split.name()))?;
+    if every > 1 {
+        ds.frames = ds.frames.into_iter().enumerate().filter(|(i, _)| i % every == 0).map(|(_, f)| f).collect();
+    }
     let vocab = Vocab::from_itos(model.config.vocab.clone());
     let mut frames = prepare(&ds, &model.extractor, &vocab)?;
     if let Some(n) = limit {
@@ -328,10 +340,10 @@ fn extractor(a: ExtractorArgs) -> anyhow::Result<()> {
     let config = with_provenance(model.config.clone(), "extractor");
     let (_, head) = extractor_and_head(&config, &varmap, c.seed, &dev)?;
     let run = RunDir::create(&c.out)?;
-    let mut frames = load_frames(&c.data, &c.split, &model, c.max_frames)?;
+    let mut frames = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
     let novel_start = frames.len();
     if let Some(nd) = &a.novel_data {
-        frames.extend(load_frames(nd, &a.novel_split, &model, c.max_frames)?);
+        frames.extend(load_frames_every(nd, &a.novel_split, &model, c.max_frames, c.every)?);
     }
     let p0 = parse_classes(&a.period0)?;
     let p1 = parse_classes(&a.period1)?;
@@ -389,7 +401,7 @@ fn caption(a: CaptionArgs) -> anyhow::Result<()> {
     let (model, varmap) = starting_model(c, Some(&a.weights), reinit, &dev)?;
     let config = with_provenance(model.config.clone(), "caption");
     let run = RunDir::create(&c.out)?;
-    let frames = load_frames(&c.data, &c.split, &model, c.max_frames)?;
+    let frames = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
     let val = val_frames(c, &model)?;
     let feats = cache_features(&model, &frames, a.feature_bn)?;
     let lr = if a.lr == "reference" {
@@ -413,7 +425,7 @@ fn graph(a: GraphArgs) -> anyhow::Result<()> {
     let (model, varmap) = starting_model(c, Some(&a.weights), reinit, &dev)?;
     let config = with_provenance(model.config.clone(), "graph");
     let run = RunDir::create(&c.out)?;
-    let src = load_frames(&c.data, &c.split, &model, c.max_frames)?;
+    let src = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
     let src_feats = cache_features(&model, &src, a.feature_bn)?;
     let val = val_frames(c, &model)?;
     let tgt = match &a.target_data {
@@ -529,7 +541,7 @@ fn mtl(a: MtlArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&scores)?);
         return finish(&run, &config, &varmap, "task-aware MTL (assembled)");
     }
-    let frames = load_frames(&c.data, &c.split, &model, c.max_frames)?;
+    let frames = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
     let teacher = match a.regime {
         Regime::Kd => Some(MtlModel::load(a.teacher.as_ref().unwrap_or(&init), &dev)?),
         _ => None,
