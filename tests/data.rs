@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use surgscene::data::endovis::Dataset;
 use surgscene::data::error::{DataError, Problem};
 use surgscene::data::splits::Split;
-use surgscene::data::synth::{paper_sequences, render_sequence, write_dataset, Domain, ImageFormat, SynthConfig};
+use surgscene::data::synth::{paper_sequences, render_sequence, write_dataset, Domain, ImageFormat, SequenceRenderer, SynthConfig};
 use surgscene::data::vocab::{Vocab, BOS, EOS, PAPER_VOCAB, UNK};
 use surgscene::labels;
 
@@ -36,7 +36,7 @@ fn synth_write_open_check_round_trip() {
         }
         // PNG is lossless: the file holds exactly the generated pixels.
         let decoded = image::open(&read[3].image_path).unwrap().to_rgb8();
-        assert_eq!(decoded, generated[3].image);
+        assert!(decoded == generated[3].image, "PNG pixels differ from the generated frame");
     }
     assert_eq!(summary.instrument_boxes, ds.frames.iter().map(|f| f.objects.len() - 1).sum::<usize>());
 }
@@ -58,18 +58,29 @@ fn deterministic_for_a_seed_and_prefix_stable() {
     let a: Vec<_> = render_sequence(&cfg, 4, 8).collect();
     let b: Vec<_> = render_sequence(&cfg, 4, 8).collect();
     let prefix: Vec<_> = render_sequence(&cfg, 4, 3).collect();
+    // Scripting a much longer sequence must not change the early frames (e.g. no blood pool
+    // for a segment the short script never reaches).
+    for seq in 1..=8 {
+        let short = SequenceRenderer::new(&cfg, seq, 6);
+        let long = SequenceRenderer::new(&cfg, seq, 400);
+        for t in [0, 5] {
+            let (s, l) = (short.frame(t), long.frame(t));
+            assert!(s.image == l.image, "seq {seq} frame {t}: images differ");
+            assert_eq!(s.objects, l.objects);
+        }
+    }
     for (x, y) in a.iter().zip(&b) {
-        assert_eq!(x.image, y.image);
+        assert!(x.image == y.image, "same seed, different image");
         assert_eq!(x.objects, y.objects);
         assert_eq!(x.caption, y.caption);
     }
     for (x, y) in prefix.iter().zip(&a) {
-        assert_eq!(x.image, y.image, "a shorter sequence is a prefix of a longer one");
+        assert!(x.image == y.image, "a shorter sequence is a prefix of a longer one");
     }
     let other: Vec<_> = render_sequence(&small(Domain::Source, 6), 4, 1).collect();
-    assert_ne!(other[0].image, a[0].image);
+    assert!(other[0].image != a[0].image);
     let other_seq: Vec<_> = render_sequence(&cfg, 5, 1).collect();
-    assert_ne!(other_seq[0].image, a[0].image);
+    assert!(other_seq[0].image != a[0].image);
 }
 
 /// Many frames of both domains: label sets, caption vocabulary, box validity, temporal coherence.

@@ -27,7 +27,7 @@ pub fn draw_annotations(img: &RgbImage, objects: &[Annotation], caption: Option<
     let k = out_width as f32 / img.width() as f32;
     let out_h = (img.height() as f32 * k).round().max(1.0) as u32;
     let small = resize(img, out_width, out_h, FilterType::Triangle);
-    let font_scale = if out_width >= 480 { 2 } else { 1 };
+    let font_scale = if out_width >= 360 { 2 } else { 1 };
     let line_h = 9 * font_scale;
     let chars_per_line = (out_width as usize).saturating_sub(8) / (6 * font_scale as usize);
     let lines = caption.map(|c| wrap(&c.to_ascii_uppercase(), chars_per_line.max(1))).unwrap_or_default();
@@ -40,9 +40,12 @@ pub fn draw_annotations(img: &RgbImage, objects: &[Annotation], caption: Option<
         rect(&mut out, b, c, out_h);
         if !o.is_tissue() {
             let label = format!("{}: {}", labels::NODE_CLASSES[o.class], labels::INTERACTIONS[o.interaction]).to_ascii_uppercase();
-            let ty = if b[1] >= line_h as i64 + 2 { b[1] - line_h as i64 } else { b[1] + 3 };
-            let tx = b[0].clamp(0, (out_width as i64 - (label.len() as i64) * 6 * font_scale as i64).max(0));
-            text(&mut out, &label, tx, ty, font_scale, c, out_h);
+            // Labels too wide for the image drop to the small font.
+            let fs = if label.len() as u32 * 6 * font_scale > out_width { 1 } else { font_scale };
+            let lh = 9 * fs as i64;
+            let ty = if b[1] >= lh + 2 { b[1] - lh } else { b[1] + 3 };
+            let tx = b[0].clamp(0, (out_width as i64 - (label.len() as i64) * 6 * fs as i64).max(0));
+            text(&mut out, &label, tx, ty, fs, c, out_h);
         }
     }
     for (i, l) in lines.iter().enumerate() {

@@ -10,6 +10,12 @@ use rand_chacha::ChaCha8Rng;
 
 /// Frames over which contact is made or released.
 const EASE: f32 = 8.0;
+/// Blood pools before a suction segment this many frames ahead of it.
+const POOL_LEAD: usize = 40;
+/// Events and segments are scripted this far past the last frame. A frame depends only on
+/// events starting before it + POOL_LEAD + a segment's half length (pins and marks are placed at
+/// segment middles), so with this margin a shorter run is an exact prefix of a longer one.
+const HORIZON: usize = 160;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Kind {
@@ -170,8 +176,10 @@ impl Scene {
             gain_phase: rng.random_range(0.0..6.3),
             thread_colour: if rng.random_bool(0.5) { [0.45, 0.22, 0.62] } else { [0.22, 0.55, 0.32] },
         };
-        // Camera events and glare: their own stream.
+        // Camera pans, defocus and glare: one stream each, so the number of events (which
+        // depends on the sequence length) never shifts another stream.
         let mut ev = ChaCha8Rng::seed_from_u64(rng.random());
+        let frames = frames + HORIZON;
         let mut t = ev.random_range(20..80);
         while t < frames {
             let len = ev.random_range(5..12);
@@ -180,12 +188,14 @@ impl Scene {
             scene.pans.push(Pan { start: t, len, delta: [ang.cos() * mag, ang.sin() * mag] });
             t += len + ev.random_range(40..160);
         }
+        let mut ev = ChaCha8Rng::seed_from_u64(rng.random());
         let mut t = ev.random_range(30..120);
         while t < frames {
             let len = ev.random_range(6..16);
             scene.defocus.push((t, len));
             t += len + ev.random_range(80..250);
         }
+        let mut ev = ChaCha8Rng::seed_from_u64(rng.random());
         let mut t = ev.random_range(0..60);
         while t < frames {
             let len = ev.random_range(4..18);
@@ -285,7 +295,7 @@ impl Scene {
                     instruments::STAPLE => marks.push(mk(MarkKind::Staples, seg.start + seg.len / 3, seg.start + seg.len / 3, tip.jaw_len, None)),
                     instruments::SUTURING => marks.push(mk(MarkKind::Stitch, seg.start + seg.len * 2 / 3, seg.start + seg.len * 2 / 3, r, None)),
                     instruments::SUCTION => {
-                        marks.push(mk(MarkKind::BloodPool, seg.start.saturating_sub(40), seg.start, 2.8 * r, Some(seg.end())))
+                        marks.push(mk(MarkKind::BloodPool, seg.start.saturating_sub(POOL_LEAD), seg.start, 2.8 * r, Some(seg.end())))
                     }
                     _ => {}
                 }

@@ -141,8 +141,10 @@ impl TissueBase {
             .for_each(|(y, (((hrow, arow), irow), brow))| {
                 let yf = y as f32 + 0.5;
                 for x in 0..w {
-                    let xf = x as f32 + 0.5;
-                    let rho = shape.rho(xf, yf);
+                    let xf0 = x as f32 + 0.5;
+                    let rho = shape.rho(xf0, yf);
+                    // Texture lookups on rotated axes, so nothing lines up with the pixel grid.
+                    let (xf, yf) = (0.8 * xf0 - 0.6 * yf + 4096.0, 0.6 * xf0 + 0.8 * yf);
                     let m = smoothstep(1.02, 0.97, rho);
                     let n_lo = noise.fbm(xf / lo, yf / lo, 3);
                     let n_mid = noise.fbm(xf / (grain * 4.0) + 31.0, yf / (grain * 4.0), 3);
@@ -176,7 +178,7 @@ impl TissueBase {
         for v in &vessels {
             for (i, seg) in v.pts.windows(2).enumerate() {
                 let r = v.width[i];
-                stamp_segment(&mut albedo, &mut height, w, h, seg[0], seg[1], r, pal.vessel, 0.45);
+                stamp_segment(&mut albedo, &mut height, w, h, seg[0], seg[1], r, pal.vessel, 0.45, 0.15);
             }
         }
         let stains = rng.random_range(1..4);
@@ -185,7 +187,7 @@ impl TissueBase {
             let r = rng.random_range(18.0..50.0) * scale;
             let lobes: Vec<[f32; 2]> = (0..8).map(|_| [c[0] + rng.random_range(-r..r) * 0.5, c[1] + rng.random_range(-r..r) * 0.5]).collect();
             for l in lobes {
-                stamp_segment(&mut albedo, &mut height, w, h, c, l, r * 0.55, [0.32, 0.02, 0.03], 0.8);
+                stamp_segment(&mut albedo, &mut height, w, h, c, l, r * 0.55, [0.36, 0.03, 0.04], 0.6, 0.0);
             }
         }
         // Shade with the coaxial endoscope light: diffuse from the full (bumpy) normal; wet
@@ -242,9 +244,9 @@ impl TissueBase {
     }
 }
 
-/// Paint a soft line into the albedo (vessels, stains) and lower the height under it slightly.
+/// Paint a soft line into the albedo (vessels, stains) and lower the height under it by `dent` radii.
 #[allow(clippy::too_many_arguments)]
-fn stamp_segment(albedo: &mut [[f32; 3]], height: &mut [f32], w: usize, h: usize, a: [f32; 2], b: [f32; 2], r: f32, col: [f32; 3], alpha: f32) {
+fn stamp_segment(albedo: &mut [[f32; 3]], height: &mut [f32], w: usize, h: usize, a: [f32; 2], b: [f32; 2], r: f32, col: [f32; 3], alpha: f32, dent: f32) {
     let x0 = (a[0].min(b[0]) - r - 2.0).floor().max(0.0) as usize;
     let y0 = (a[1].min(b[1]) - r - 2.0).floor().max(0.0) as usize;
     let x1 = ((a[0].max(b[0]) + r + 2.0).ceil().max(0.0) as usize).min(w);
@@ -261,7 +263,7 @@ fn stamp_segment(albedo: &mut [[f32; 3]], height: &mut [f32], w: usize, h: usize
             if k > 0.0 {
                 let i = y * w + x;
                 albedo[i] = mix3(albedo[i], col, k);
-                height[i] -= k * r * 0.15;
+                height[i] -= k * r * dent;
             }
         }
     }
