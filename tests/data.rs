@@ -6,12 +6,19 @@ use std::path::{Path, PathBuf};
 use surgscene::data::endovis::Dataset;
 use surgscene::data::error::{DataError, Problem};
 use surgscene::data::splits::Split;
-use surgscene::data::synth::{paper_sequences, render_sequence, write_dataset, Domain, ImageFormat, SequenceRenderer, SynthConfig};
+use surgscene::data::synth::{
+    paper_sequences, render_sequence, write_dataset, Domain, ImageFormat, SequenceRenderer,
+    SynthConfig,
+};
 use surgscene::data::vocab::{Vocab, BOS, EOS, PAPER_VOCAB, UNK};
 use surgscene::labels;
 
 fn small(domain: Domain, seed: u64) -> SynthConfig {
-    SynthConfig { width: 160, height: 128, ..SynthConfig::new(domain, seed) }
+    SynthConfig {
+        width: 160,
+        height: 128,
+        ..SynthConfig::new(domain, seed)
+    }
 }
 
 #[test]
@@ -32,23 +39,36 @@ fn synth_write_open_check_round_trip() {
             assert_eq!((r.width, r.height), (160, 128));
             assert_eq!(r.objects, g.objects, "{}", r.image_path.display());
             assert_eq!(r.caption.as_deref(), Some(g.caption.as_str()));
-            assert!(r.image_path.starts_with(dir.path().join(format!("seq_{seq}/left_frames"))));
+            assert!(r
+                .image_path
+                .starts_with(dir.path().join(format!("seq_{seq}/left_frames"))));
         }
         // PNG is lossless: the file holds exactly the generated pixels.
         let decoded = image::open(&read[3].image_path).unwrap().to_rgb8();
-        assert!(decoded == generated[3].image, "PNG pixels differ from the generated frame");
+        assert!(
+            decoded == generated[3].image,
+            "PNG pixels differ from the generated frame"
+        );
     }
-    assert_eq!(summary.instrument_boxes, ds.frames.iter().map(|f| f.objects.len() - 1).sum::<usize>());
+    assert_eq!(
+        summary.instrument_boxes,
+        ds.frames.iter().map(|f| f.objects.len() - 1).sum::<usize>()
+    );
 }
 
 #[test]
 fn jpeg_output_is_readable() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = SynthConfig { format: ImageFormat::Jpeg { quality: 85 }, ..small(Domain::Target, 2) };
+    let cfg = SynthConfig {
+        format: ImageFormat::Jpeg { quality: 85 },
+        ..small(Domain::Target, 2)
+    };
     write_dataset(&cfg, dir.path(), &[3], 2).unwrap();
     let ds = Dataset::open(dir.path(), &Split::all()).unwrap();
     assert_eq!(ds.frames.len(), 2);
-    assert!(ds.frames[0].image_path.ends_with("3/resized_frames/frame000.jpg"));
+    assert!(ds.frames[0]
+        .image_path
+        .ends_with("3/resized_frames/frame000.jpg"));
     assert_eq!((ds.frames[0].width, ds.frames[0].height), (160, 128));
 }
 
@@ -75,7 +95,10 @@ fn deterministic_for_a_seed_and_prefix_stable() {
         assert_eq!(x.caption, y.caption);
     }
     for (x, y) in prefix.iter().zip(&a) {
-        assert!(x.image == y.image, "a shorter sequence is a prefix of a longer one");
+        assert!(
+            x.image == y.image,
+            "a shorter sequence is a prefix of a longer one"
+        );
     }
     let other: Vec<_> = render_sequence(&small(Domain::Source, 6), 4, 1).collect();
     assert!(other[0].image != a[0].image);
@@ -89,7 +112,11 @@ fn generated_labels_captions_and_motion_are_plausible() {
     let paper: HashSet<&str> = PAPER_VOCAB.iter().copied().collect();
     let td_kinds: HashSet<usize> = [0, 2, 6, 7, 10].into_iter().collect();
     for domain in [Domain::Source, Domain::Target] {
-        let cfg = SynthConfig { width: 128, height: 104, ..SynthConfig::new(domain, 21) };
+        let cfg = SynthConfig {
+            width: 128,
+            height: 104,
+            ..SynthConfig::new(domain, 21)
+        };
         let mut interactions = HashSet::new();
         for seq in 1..=4 {
             let frames: Vec<_> = render_sequence(&cfg, seq, 40).collect();
@@ -101,7 +128,10 @@ fn generated_labels_captions_and_motion_are_plausible() {
                 assert!(f.objects[1..].iter().all(|o| !o.is_tissue()));
                 for o in &f.objects {
                     let [x0, y0, x1, y1] = o.bbox;
-                    assert!(0 <= x0 && x0 < x1 && x1 < 128 && 0 <= y0 && y0 < y1 && y1 < 104, "{o:?}");
+                    assert!(
+                        0 <= x0 && x0 < x1 && x1 < 128 && 0 <= y0 && y0 < y1 && y1 < 104,
+                        "{o:?}"
+                    );
                 }
                 for o in &f.objects[1..] {
                     match domain {
@@ -114,15 +144,30 @@ fn generated_labels_captions_and_motion_are_plausible() {
                     interactions.insert(o.interaction);
                 }
                 for tok in surgscene::data::vocab::tokenize(&f.caption) {
-                    assert!(paper.contains(tok.as_str()), "{tok:?} of {:?} not in the 41-token vocab", f.caption);
+                    assert!(
+                        paper.contains(tok.as_str()),
+                        "{tok:?} of {:?} not in the 41-token vocab",
+                        f.caption
+                    );
                 }
                 assert_eq!(f.caption.is_empty(), f.objects.len() == 1);
                 // Track the first instrument's interaction run and box motion.
-                if let (Some(o), Some(prev)) = (f.objects.get(1), t.checked_sub(1).map(|p| &frames[p])) {
+                if let (Some(o), Some(prev)) =
+                    (f.objects.get(1), t.checked_sub(1).map(|p| &frames[p]))
+                {
                     if let Some(p) = prev.objects.iter().find(|q| q.class == o.class) {
-                        let shift = (o.bbox[0] - p.bbox[0]).abs().max((o.bbox[1] - p.bbox[1]).abs());
-                        let edge = o.bbox[2] >= 127 || o.bbox[3] >= 103 || o.bbox[0] == 0 || o.bbox[1] == 0;
-                        assert!(shift <= 24 || edge, "box jumped by {shift}px between frames {} and {t}", t - 1);
+                        let shift = (o.bbox[0] - p.bbox[0])
+                            .abs()
+                            .max((o.bbox[1] - p.bbox[1]).abs());
+                        let edge = o.bbox[2] >= 127
+                            || o.bbox[3] >= 103
+                            || o.bbox[0] == 0
+                            || o.bbox[1] == 0;
+                        assert!(
+                            shift <= 24 || edge,
+                            "box jumped by {shift}px between frames {} and {t}",
+                            t - 1
+                        );
                     }
                 }
                 let key = f.objects.get(1).map(|o| (o.class, o.interaction));
@@ -138,7 +183,10 @@ fn generated_labels_captions_and_motion_are_plausible() {
             }
             runs.push(run);
             let mean = runs.iter().sum::<usize>() as f32 / runs.len() as f32;
-            assert!(mean >= 8.0, "interactions should last many frames, runs {runs:?}");
+            assert!(
+                mean >= 8.0,
+                "interactions should last many frames, runs {runs:?}"
+            );
         }
         assert!(interactions.len() >= 3, "{domain}: {interactions:?}");
     }
@@ -175,7 +223,8 @@ fn obj(name: &str, b: [i64; 4], interaction: &str) -> String {
 fn each_malformed_file_gives_its_specific_error_naming_the_file() {
     let root = tempfile::tempdir().unwrap();
     let good = obj("bipolar_forceps", [10, 10, 50, 60], "Grasping");
-    let cases: Vec<(u32, String, Box<dyn Fn(&Problem) -> bool>, &str)> = vec![
+    type Case = (u32, String, Box<dyn Fn(&Problem) -> bool>, &'static str);
+    let cases: Vec<Case> = vec![
         (1, format!("<a>{TISSUE}<objects><name>suction</name><interaction>Idle</interaction></objects></a>"), Box::new(|p| *p == Problem::MissingBox), "objects[1]/bndbox"),
         (2, format!("<a>{TISSUE}{}</a>", obj("scalpel", [1, 1, 5, 5], "Idle")), Box::new(|p| *p == Problem::UnknownClass("scalpel".into())), "objects[1]/name"),
         (3, format!("<a>{TISSUE}{}</a>", obj("suction", [1, 1, 5, 5], "Juggling")), Box::new(|p| *p == Problem::UnknownInteraction("Juggling".into())), "objects[1]/interaction"),
@@ -202,23 +251,44 @@ fn each_malformed_file_gives_its_specific_error_naming_the_file() {
     // An underscore in the frame name.
     let (xml_n, _) = one_frame(root.path(), 14);
     std::fs::rename(&xml_n, root.path().join("seq_14/xml/frame_000.xml")).unwrap();
-    std::fs::rename(root.path().join("seq_14/left_frames/frame000.png"), root.path().join("seq_14/left_frames/frame_000.png")).unwrap();
+    std::fs::rename(
+        root.path().join("seq_14/left_frames/frame000.png"),
+        root.path().join("seq_14/left_frames/frame_000.png"),
+    )
+    .unwrap();
 
     let problems = Dataset::check(root.path(), &Split::all());
     let msgs: Vec<String> = problems.iter().map(|e| e.to_string()).collect();
     for (i, (seq, _, is_expected, element)) in cases.iter().enumerate() {
-        let hit = problems.iter().find(|e| matches!(e, DataError::Invalid { file, element: el, problem }
-            if file == &files[i] && el == element && is_expected(problem)));
-        assert!(hit.is_some(), "case seq {seq}: no matching error in {msgs:#?}");
+        let hit = problems.iter().find(|e| {
+            matches!(e, DataError::Invalid { file, element: el, problem }
+            if file == &files[i] && el == element && is_expected(problem))
+        });
+        assert!(
+            hit.is_some(),
+            "case seq {seq}: no matching error in {msgs:#?}"
+        );
         let m = hit.unwrap().to_string();
-        assert!(m.contains(&files[i].display().to_string()) && m.contains(element), "{m}");
+        assert!(
+            m.contains(&files[i].display().to_string()) && m.contains(element),
+            "{m}"
+        );
         // open() fails on exactly that file when only that sequence is asked for.
         let only = Dataset::open(root.path(), &Split::custom(vec![*seq])).unwrap_err();
-        assert!(only.to_string().contains(&files[i].display().to_string()), "{only}");
+        assert!(
+            only.to_string().contains(&files[i].display().to_string()),
+            "{only}"
+        );
     }
     assert!(problems.iter().any(|e| matches!(e, DataError::Invalid { file, problem: Problem::UnreadableImage(_), .. } if file == &img_u)));
     assert!(problems.iter().any(|e| matches!(e, DataError::Invalid { file, problem: Problem::MissingImage, .. } if file == &xml_m)));
-    assert!(problems.iter().any(|e| matches!(e, DataError::Invalid { problem: Problem::UnderscoreInName, .. })));
+    assert!(problems.iter().any(|e| matches!(
+        e,
+        DataError::Invalid {
+            problem: Problem::UnderscoreInName,
+            ..
+        }
+    )));
     assert_eq!(problems.len(), cases.len() + 3, "{msgs:#?}");
 }
 
@@ -227,21 +297,63 @@ fn split_presets_on_paper_numbering_for_both_layouts() {
     let root = tempfile::tempdir().unwrap();
     let sd = paper_sequences(Domain::Source);
     assert_eq!(sd.len(), 14);
-    write_dataset(&SynthConfig { width: 64, height: 48, ..SynthConfig::new(Domain::Source, 3) }, &root.path().join("sd"), &sd, 1).unwrap();
+    write_dataset(
+        &SynthConfig {
+            width: 64,
+            height: 48,
+            ..SynthConfig::new(Domain::Source, 3)
+        },
+        &root.path().join("sd"),
+        &sd,
+        1,
+    )
+    .unwrap();
     let td = paper_sequences(Domain::Target);
     assert_eq!(td, (1..=23).collect::<Vec<_>>());
-    write_dataset(&SynthConfig { width: 64, height: 48, ..SynthConfig::new(Domain::Target, 3) }, &root.path().join("td"), &td, 1).unwrap();
-    assert!(root.path().join("td/17/resized_frames/frame000.png").is_file(), "TORS layout");
+    write_dataset(
+        &SynthConfig {
+            width: 64,
+            height: 48,
+            ..SynthConfig::new(Domain::Target, 3)
+        },
+        &root.path().join("td"),
+        &td,
+        1,
+    )
+    .unwrap();
+    assert!(
+        root.path()
+            .join("td/17/resized_frames/frame000.png")
+            .is_file(),
+        "TORS layout"
+    );
     assert!(root.path().join("td/17/xml/frame000.xml").is_file());
-    let count = |sub: &str, split: &str| Dataset::open(&root.path().join(sub), &Split::parse(split).unwrap()).unwrap().sequences();
-    assert_eq!(count("sd", "sd-train"), vec![2, 3, 4, 6, 7, 9, 10, 11, 12, 14, 15]);
+    let count = |sub: &str, split: &str| {
+        Dataset::open(&root.path().join(sub), &Split::parse(split).unwrap())
+            .unwrap()
+            .sequences()
+    };
+    assert_eq!(
+        count("sd", "sd-train"),
+        vec![2, 3, 4, 6, 7, 9, 10, 11, 12, 14, 15]
+    );
     assert_eq!(count("sd", "sd-val"), vec![1, 5, 16]);
-    assert_eq!(count("td", "td-train"), vec![14, 15, 16, 17, 18, 19, 21, 22]);
-    assert_eq!(count("td", "td-val"), vec![1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 20, 23]);
+    assert_eq!(
+        count("td", "td-train"),
+        vec![14, 15, 16, 17, 18, 19, 21, 22]
+    );
+    assert_eq!(
+        count("td", "td-val"),
+        vec![1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 20, 23]
+    );
     assert_eq!(count("td", "seq:1,5,16"), vec![1, 5, 16]);
     assert_eq!(count("td", "all").len(), 23);
     let ds = Dataset::open(&root.path().join("td"), &Split::parse("td-train").unwrap()).unwrap();
-    assert!(ds.frames.iter().all(|f| f.objects.iter().skip(1).all(|o| labels::TARGET_INSTRUMENTS.contains(&o.class))));
+    assert!(ds.frames.iter().all(|f| f
+        .objects
+        .iter()
+        .skip(1)
+        .all(|o| labels::TARGET_INSTRUMENTS.contains(&o.class))));
     // A split naming a sequence the data lacks is an error that says which.
     match Dataset::open(&root.path().join("sd"), &Split::parse("td-val").unwrap()) {
         Err(DataError::MissingSequence { seq, .. }) => assert_eq!(seq, 8),
@@ -254,12 +366,27 @@ fn vocab_from_synthetic_captions_is_within_the_paper_vocab() {
     let mut captions = Vec::new();
     for domain in [Domain::Source, Domain::Target] {
         for seq in 1..=3 {
-            captions.extend(render_sequence(&SynthConfig { width: 96, height: 80, ..SynthConfig::new(domain, 8) }, seq, 10).map(|f| f.caption));
+            captions.extend(
+                render_sequence(
+                    &SynthConfig {
+                        width: 96,
+                        height: 80,
+                        ..SynthConfig::new(domain, 8)
+                    },
+                    seq,
+                    10,
+                )
+                .map(|f| f.caption),
+            );
         }
     }
     let v = Vocab::build(captions.iter().map(String::as_str), 2);
     assert_eq!(&v.itos[..4], ["<unk>", "<pad>", "<bos>", "<eos>"]);
-    assert!(v.itos.iter().all(|t| PAPER_VOCAB.contains(&t.as_str())), "{:?}", v.itos);
+    assert!(
+        v.itos.iter().all(|t| PAPER_VOCAB.contains(&t.as_str())),
+        "{:?}",
+        v.itos
+    );
     let ids = v.encode(&captions[0]);
     assert_eq!((ids[0], *ids.last().unwrap()), (BOS, EOS));
     let paper = Vocab::from_itos(PAPER_VOCAB.iter().map(|s| s.to_string()).collect());
@@ -273,15 +400,35 @@ fn vocab_from_synthetic_captions_is_within_the_paper_vocab() {
 fn data_check_cli_lists_problems_and_fails() {
     let root = tempfile::tempdir().unwrap();
     let (xml, _) = one_frame(root.path(), 1);
-    std::fs::write(&xml, format!("<a>{TISSUE}{}</a>", obj("scalpel", [1, 1, 5, 5], "Dancing"))).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_surgscene")).args(["data", "check"]).arg(root.path()).output().unwrap();
+    std::fs::write(
+        &xml,
+        format!("<a>{TISSUE}{}</a>", obj("scalpel", [1, 1, 5, 5], "Dancing")),
+    )
+    .unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_surgscene"))
+        .args(["data", "check"])
+        .arg(root.path())
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("unknown class \"scalpel\"") && text.contains("unknown interaction \"Dancing\""), "{text}");
+    assert!(
+        text.contains("unknown class \"scalpel\"")
+            && text.contains("unknown interaction \"Dancing\""),
+        "{text}"
+    );
     let ok = tempfile::tempdir().unwrap();
     one_frame(ok.path(), 2);
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_surgscene")).args(["data", "stats", "--json"]).arg(ok.path()).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_surgscene"))
+        .args(["data", "stats", "--json"])
+        .arg(ok.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v[0]["frames"], 1);
     assert_eq!(v[0]["classes"]["kidney"], 1);

@@ -3,10 +3,10 @@
 
 use crate::data::annotate::draw_annotations;
 use crate::data::endovis::Dataset;
-use anyhow::Context;
 use crate::data::splits::Split;
 use crate::data::vocab::{Vocab, MIN_FREQ};
 use crate::labels;
+use anyhow::Context;
 use serde::Serialize;
 use std::path::PathBuf;
 
@@ -90,10 +90,14 @@ pub fn split_stats(ds: &Dataset, split: &Split) -> SplitStats {
     for f in &ds.frames {
         for o in &f.objects {
             s.boxes += 1;
-            *s.classes.entry(labels::NODE_CLASSES[o.class].to_string()).or_default() += 1;
+            *s.classes
+                .entry(labels::NODE_CLASSES[o.class].to_string())
+                .or_default() += 1;
             if !o.is_tissue() {
                 s.edges += 1;
-                *s.interactions.entry(labels::INTERACTIONS[o.interaction].to_string()).or_default() += 1;
+                *s.interactions
+                    .entry(labels::INTERACTIONS[o.interaction].to_string())
+                    .or_default() += 1;
             }
         }
     }
@@ -106,7 +110,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let problems = Dataset::check(&dir, &split);
             if problems.is_empty() {
                 let ds = Dataset::open(&dir, &split)?;
-                println!("{}: ok ({} frames in {} sequences)", dir.display(), ds.frames.len(), ds.sequences().len());
+                println!(
+                    "{}: ok ({} frames in {} sequences)",
+                    dir.display(),
+                    ds.frames.len(),
+                    ds.sequences().len()
+                );
                 Ok(())
             } else {
                 for p in &problems {
@@ -145,22 +154,40 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        DataCommand::Vocab { dir, out, split, min_freq } => {
+        DataCommand::Vocab {
+            dir,
+            out,
+            split,
+            min_freq,
+        } => {
             let ds = Dataset::open(&dir, &split)?;
-            let vocab = Vocab::build(ds.frames.iter().filter_map(|f| f.caption.as_deref()), min_freq);
+            let vocab = Vocab::build(
+                ds.frames.iter().filter_map(|f| f.caption.as_deref()),
+                min_freq,
+            );
             vocab.save(&out)?;
             println!("wrote {} tokens to {}", vocab.len(), out.display());
             Ok(())
         }
-        DataCommand::Draw { dir, out, split, every, width } => {
+        DataCommand::Draw {
+            dir,
+            out,
+            split,
+            every,
+            width,
+        } => {
             let ds = Dataset::open(&dir, &split)?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let mut n = 0;
             for f in ds.frames.iter().step_by(every.max(1)) {
-                let img = image::open(&f.image_path).with_context(|| format!("decoding {}", f.image_path.display()))?.to_rgb8();
+                let img = image::open(&f.image_path)
+                    .with_context(|| format!("decoding {}", f.image_path.display()))?
+                    .to_rgb8();
                 let drawn = draw_annotations(&img, &f.objects, f.caption.as_deref(), width);
                 let path = out.join(format!("seq{}-{}.png", f.seq, f.name));
-                drawn.save(&path).with_context(|| format!("writing {}", path.display()))?;
+                drawn
+                    .save(&path)
+                    .with_context(|| format!("writing {}", path.display()))?;
                 n += 1;
             }
             println!("drew {n} frames into {}", out.display());

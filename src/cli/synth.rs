@@ -37,13 +37,20 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.width < 32 || args.height < 32 {
-        anyhow::bail!("--width and --height must be at least 32 (got {}x{})", args.width, args.height);
+        anyhow::bail!(
+            "--width and --height must be at least 32 (got {}x{})",
+            args.width,
+            args.height
+        );
     }
     if args.frames == 0 {
         anyhow::bail!("--frames must be at least 1");
     }
-    let sequences: Vec<u32> =
-        if args.split_like_paper { paper_sequences(args.domain) } else { (1..=args.sequences).collect() };
+    let sequences: Vec<u32> = if args.split_like_paper {
+        paper_sequences(args.domain)
+    } else {
+        (1..=args.sequences).collect()
+    };
     let cfg = SynthConfig {
         domain: args.domain,
         width: args.width,
@@ -54,7 +61,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None => ImageFormat::Png,
         },
     };
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .build()?;
     let summary = pool
         .install(|| write_dataset(&cfg, &args.out, &sequences, args.frames))
         .with_context(|| format!("writing the synthetic dataset to {}", args.out.display()))?;

@@ -23,15 +23,26 @@ const COLOURS: [[u8; 3]; 11] = [
 ];
 
 /// Copy of `img` scaled to `out_width`, with boxes, labels and (optionally) the caption drawn.
-pub fn draw_annotations(img: &RgbImage, objects: &[Annotation], caption: Option<&str>, out_width: u32) -> RgbImage {
+pub fn draw_annotations(
+    img: &RgbImage,
+    objects: &[Annotation],
+    caption: Option<&str>,
+    out_width: u32,
+) -> RgbImage {
     let k = out_width as f32 / img.width() as f32;
     let out_h = (img.height() as f32 * k).round().max(1.0) as u32;
     let small = resize(img, out_width, out_h, FilterType::Triangle);
     let font_scale = if out_width >= 360 { 2 } else { 1 };
     let line_h = 9 * font_scale;
     let chars_per_line = (out_width as usize).saturating_sub(8) / (6 * font_scale as usize);
-    let lines = caption.map(|c| wrap(&c.to_ascii_uppercase(), chars_per_line.max(1))).unwrap_or_default();
-    let band = if lines.is_empty() { 0 } else { lines.len() as u32 * line_h + 8 };
+    let lines = caption
+        .map(|c| wrap(&c.to_ascii_uppercase(), chars_per_line.max(1)))
+        .unwrap_or_default();
+    let band = if lines.is_empty() {
+        0
+    } else {
+        lines.len() as u32 * line_h + 8
+    };
     let mut out = RgbImage::from_pixel(out_width, out_h + band, Rgb([0, 0, 0]));
     image::imageops::replace(&mut out, &small, 0, 0);
     for o in objects {
@@ -39,17 +50,37 @@ pub fn draw_annotations(img: &RgbImage, objects: &[Annotation], caption: Option<
         let b = o.bbox.map(|v| (v as f32 * k).round() as i64);
         rect(&mut out, b, c, out_h);
         if !o.is_tissue() {
-            let label = format!("{}: {}", labels::NODE_CLASSES[o.class], labels::INTERACTIONS[o.interaction]).to_ascii_uppercase();
+            let label = format!(
+                "{}: {}",
+                labels::NODE_CLASSES[o.class],
+                labels::INTERACTIONS[o.interaction]
+            )
+            .to_ascii_uppercase();
             // Labels too wide for the image drop to the small font.
-            let fs = if label.len() as u32 * 6 * font_scale > out_width { 1 } else { font_scale };
+            let fs = if label.len() as u32 * 6 * font_scale > out_width {
+                1
+            } else {
+                font_scale
+            };
             let lh = 9 * fs as i64;
             let ty = if b[1] >= lh + 2 { b[1] - lh } else { b[1] + 3 };
-            let tx = b[0].clamp(0, (out_width as i64 - (label.len() as i64) * 6 * fs as i64).max(0));
+            let tx = b[0].clamp(
+                0,
+                (out_width as i64 - (label.len() as i64) * 6 * fs as i64).max(0),
+            );
             text(&mut out, &label, tx, ty, fs, c, out_h);
         }
     }
     for (i, l) in lines.iter().enumerate() {
-        text(&mut out, l, 4, (out_h + 4 + i as u32 * line_h) as i64, font_scale, Rgb([255, 255, 255]), out_h + band);
+        text(
+            &mut out,
+            l,
+            4,
+            (out_h + 4 + i as u32 * line_h) as i64,
+            font_scale,
+            Rgb([255, 255, 255]),
+            out_h + band,
+        );
     }
     out
 }
@@ -98,7 +129,11 @@ fn text(img: &mut RgbImage, s: &str, x: i64, y: i64, scale: u32, c: Rgb<u8>, max
         for yy in -1..8 * sc {
             for xx in -1..6 * sc {
                 let p = (gx + xx, y + yy);
-                if p.0 >= 0 && p.1 >= 0 && (p.0 as u32) < img.width() && (p.1 as u32) < max_y.min(img.height()) {
+                if p.0 >= 0
+                    && p.1 >= 0
+                    && (p.0 as u32) < img.width()
+                    && (p.1 as u32) < max_y.min(img.height())
+                {
                     let q = img.get_pixel_mut(p.0 as u32, p.1 as u32);
                     *q = Rgb([q[0] / 3, q[1] / 3, q[2] / 3]);
                 }
@@ -109,7 +144,13 @@ fn text(img: &mut RgbImage, s: &str, x: i64, y: i64, scale: u32, c: Rgb<u8>, max
                 if bits & (0x10 >> col) != 0 {
                     for dy in 0..sc {
                         for dx in 0..sc {
-                            put(img, gx + col as i64 * sc + dx, y + row as i64 * sc + dy, c, max_y);
+                            put(
+                                img,
+                                gx + col as i64 * sc + dx,
+                                y + row as i64 * sc + dy,
+                                c,
+                                max_y,
+                            );
                         }
                     }
                 }
@@ -173,8 +214,17 @@ mod tests {
     #[test]
     fn boxes_are_drawn_in_class_colour_at_scaled_position() {
         let img = RgbImage::from_pixel(200, 100, Rgb([10, 10, 10]));
-        let objs = [Annotation { class: 3, bbox: [20, 40, 120, 90], interaction: 9 }];
-        let out = draw_annotations(&img, &objs, Some("large needle driver is suturing tissue"), 100);
+        let objs = [Annotation {
+            class: 3,
+            bbox: [20, 40, 120, 90],
+            interaction: 9,
+        }];
+        let out = draw_annotations(
+            &img,
+            &objs,
+            Some("large needle driver is suturing tissue"),
+            100,
+        );
         assert_eq!(out.width(), 100);
         assert!(out.height() > 50, "caption band added");
         // Box corner (20,40)/2 = (10,20) has the class colour; the centre is untouched.

@@ -90,7 +90,10 @@ impl Dataset {
         if !problems.is_empty() {
             return Err(problems.swap_remove(0));
         }
-        Ok(Dataset { root: root.to_path_buf(), frames })
+        Ok(Dataset {
+            root: root.to_path_buf(),
+            frames,
+        })
     }
 
     /// Every problem of the frames in `split` (empty = the data is fine).
@@ -122,7 +125,10 @@ pub fn sequence_dirs(root: &Path) -> Result<Vec<SequenceDir>, DataError> {
             continue;
         }
         let name = entry.file_name().to_string_lossy().into_owned();
-        let found = if let Some(n) = name.strip_prefix("seq_").and_then(|n| n.parse::<u32>().ok()) {
+        let found = if let Some(n) = name
+            .strip_prefix("seq_")
+            .and_then(|n| n.parse::<u32>().ok())
+        {
             Some((n, Layout::EndoVis))
         } else {
             name.parse::<u32>().ok().map(|n| (n, Layout::Tors))
@@ -132,7 +138,12 @@ pub fn sequence_dirs(root: &Path) -> Result<Vec<SequenceDir>, DataError> {
             continue;
         }
         if let Some(prev) = out.iter().find(|d| d.seq == seq) {
-            return Err(DataError::DuplicateSequence { root: root.into(), seq, first: prev.path.clone(), second: path });
+            return Err(DataError::DuplicateSequence {
+                root: root.into(),
+                seq,
+                first: prev.path.clone(),
+                second: path,
+            });
         }
         out.push(SequenceDir { seq, layout, path });
     }
@@ -150,7 +161,11 @@ fn scan(root: &Path, split: &Split) -> Result<(Vec<FrameRecord>, Vec<DataError>)
     if let Some(wanted) = split.sequences() {
         for &seq in wanted {
             if !dirs.iter().any(|d| d.seq == seq) {
-                problems.push(DataError::MissingSequence { root: root.into(), split: split.name().into(), seq });
+                problems.push(DataError::MissingSequence {
+                    root: root.into(),
+                    split: split.name().into(),
+                    seq,
+                });
             }
         }
     }
@@ -174,10 +189,17 @@ fn scan(root: &Path, split: &Split) -> Result<(Vec<FrameRecord>, Vec<DataError>)
 }
 
 fn read_frame(dir: &SequenceDir, xml: &Path) -> Result<FrameRecord, Vec<DataError>> {
-    let name = xml.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = xml
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let mut problems = Vec::new();
     if name.contains('_') {
-        problems.push(DataError::invalid(xml, "file name", Problem::UnderscoreInName));
+        problems.push(DataError::invalid(
+            xml,
+            "file name",
+            Problem::UnderscoreInName,
+        ));
     }
     let frames_dir = dir.path.join(dir.layout.frames_dir());
     let image_path = IMAGE_EXTENSIONS
@@ -189,13 +211,21 @@ fn read_frame(dir: &SequenceDir, xml: &Path) -> Result<FrameRecord, Vec<DataErro
     let size = match &image_path {
         None => {
             let expected = frames_dir.join(format!("{name}.png"));
-            problems.push(DataError::invalid(xml, format!("image {}", expected.display()), Problem::MissingImage));
+            problems.push(DataError::invalid(
+                xml,
+                format!("image {}", expected.display()),
+                Problem::MissingImage,
+            ));
             None
         }
         Some(p) => match image::image_dimensions(p) {
             Ok(wh) => Some(wh),
             Err(e) => {
-                problems.push(DataError::invalid(p, "image header", Problem::UnreadableImage(e.to_string())));
+                problems.push(DataError::invalid(
+                    p,
+                    "image header",
+                    Problem::UnreadableImage(e.to_string()),
+                ));
                 None
             }
         },
@@ -211,21 +241,27 @@ fn read_frame(dir: &SequenceDir, xml: &Path) -> Result<FrameRecord, Vec<DataErro
         for (i, o) in x.objects.iter().enumerate() {
             let [x0, y0, x1, y1] = o.bbox;
             if x0 < 0 || y0 < 0 || x1 >= w as i64 || y1 >= h as i64 {
-                let p = Problem::BoxOutsideImage { bbox: o.bbox, width: w, height: h };
+                let p = Problem::BoxOutsideImage {
+                    bbox: o.bbox,
+                    width: w,
+                    height: h,
+                };
                 problems.push(DataError::invalid(xml, format!("objects[{i}]/bndbox"), p));
             }
         }
     }
     match (parsed, size, image_path) {
-        (Some(x), Some((width, height)), Some(image_path)) if problems.is_empty() => Ok(FrameRecord {
-            seq: dir.seq,
-            name,
-            image_path,
-            width,
-            height,
-            objects: x.objects,
-            caption: x.caption,
-        }),
+        (Some(x), Some((width, height)), Some(image_path)) if problems.is_empty() => {
+            Ok(FrameRecord {
+                seq: dir.seq,
+                name,
+                image_path,
+                width,
+                height,
+                objects: x.objects,
+                caption: x.caption,
+            })
+        }
         _ => Err(problems),
     }
 }

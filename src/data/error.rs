@@ -29,7 +29,11 @@ pub enum Problem {
     /// xmin > xmax or ymin > ymax.
     InvertedBox([i64; 4]),
     /// A coordinate lies outside `[0, width-1] x [0, height-1]` (boxes are inclusive pixel indices).
-    BoxOutsideImage { bbox: [i64; 4], width: u32, height: u32 },
+    BoxOutsideImage {
+        bbox: [i64; 4],
+        width: u32,
+        height: u32,
+    },
     /// The image header cannot be read.
     UnreadableImage(String),
     /// An XML file has no image of the same stem next to it.
@@ -47,17 +51,31 @@ impl fmt::Display for Problem {
             Problem::NotAnInteger(t) => write!(f, "{t:?} is not an integer"),
             Problem::UnknownClass(n) => write!(f, "unknown class {n:?}"),
             Problem::UnknownInteraction(n) => write!(f, "unknown interaction {n:?}"),
-            Problem::TissueNotFirst => write!(f, "tissue object after an instrument (tissue objects must come first)"),
+            Problem::TissueNotFirst => write!(
+                f,
+                "tissue object after an instrument (tissue objects must come first)"
+            ),
             Problem::NoTissue => write!(f, "frame has no tissue object"),
             Problem::NoObjects => write!(f, "frame has no <objects>"),
             Problem::ZeroAreaBox(b) => write!(f, "zero-area box {b:?}"),
-            Problem::InvertedBox(b) => write!(f, "inverted box {b:?} (need xmin < xmax and ymin < ymax)"),
-            Problem::BoxOutsideImage { bbox, width, height } => {
-                write!(f, "box {bbox:?} outside the {width}x{height} image (inclusive pixel coordinates)")
+            Problem::InvertedBox(b) => {
+                write!(f, "inverted box {b:?} (need xmin < xmax and ymin < ymax)")
+            }
+            Problem::BoxOutsideImage {
+                bbox,
+                width,
+                height,
+            } => {
+                write!(
+                    f,
+                    "box {bbox:?} outside the {width}x{height} image (inclusive pixel coordinates)"
+                )
             }
             Problem::UnreadableImage(m) => write!(f, "unreadable image: {m}"),
             Problem::MissingImage => write!(f, "no image (.png/.jpg/.jpeg) for this XML"),
-            Problem::UnderscoreInName => write!(f, "frame name contains '_' (not allowed, SPEC §6.3)"),
+            Problem::UnderscoreInName => {
+                write!(f, "frame name contains '_' (not allowed, SPEC §6.3)")
+            }
         }
     }
 }
@@ -66,13 +84,29 @@ impl fmt::Display for Problem {
 pub enum DataError {
     /// A problem inside one file; `element` is a path such as `objects[2]/bndbox/xmin`.
     #[error("{}: {element}: {problem}", file.display())]
-    Invalid { file: PathBuf, element: String, problem: Problem },
+    Invalid {
+        file: PathBuf,
+        element: String,
+        problem: Problem,
+    },
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{}: split {split:?} names sequence {seq}, which this dataset does not have", root.display())]
-    MissingSequence { root: PathBuf, split: String, seq: u32 },
+    MissingSequence {
+        root: PathBuf,
+        split: String,
+        seq: u32,
+    },
     #[error("{}: sequence {seq} appears twice ({} and {})", root.display(), first.display(), second.display())]
-    DuplicateSequence { root: PathBuf, seq: u32, first: PathBuf, second: PathBuf },
+    DuplicateSequence {
+        root: PathBuf,
+        seq: u32,
+        first: PathBuf,
+        second: PathBuf,
+    },
     #[error("{}: no sequence folders (seq_<n>/left_frames + xml, or <n>/resized_frames + xml)", root.display())]
     NoSequences { root: PathBuf },
     #[error("bad split {spec:?}: {why} (presets: sd-train, sd-val, td-train, td-val, all; custom: seq:1,5,16)")]
@@ -84,12 +118,23 @@ pub enum DataError {
 }
 
 impl DataError {
-    pub(crate) fn invalid(file: impl Into<PathBuf>, element: impl Into<String>, problem: Problem) -> Self {
-        DataError::Invalid { file: file.into(), element: element.into(), problem }
+    pub(crate) fn invalid(
+        file: impl Into<PathBuf>,
+        element: impl Into<String>,
+        problem: Problem,
+    ) -> Self {
+        DataError::Invalid {
+            file: file.into(),
+            element: element.into(),
+            problem,
+        }
     }
 
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        DataError::Io { path: path.into(), source }
+        DataError::Io {
+            path: path.into(),
+            source,
+        }
     }
 
     /// The problem, when this error is about one element of one file.

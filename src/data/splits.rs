@@ -25,13 +25,25 @@ pub struct Split {
 impl Split {
     /// Every sequence the dataset has.
     pub fn all() -> Split {
-        Split { name: "all".into(), seqs: None }
+        Split {
+            name: "all".into(),
+            seqs: None,
+        }
     }
 
     /// A named list of sequences.
     pub fn custom(seqs: Vec<u32>) -> Split {
-        let name = format!("seq:{}", seqs.iter().map(u32::to_string).collect::<Vec<_>>().join(","));
-        Split { name, seqs: Some(seqs) }
+        let name = format!(
+            "seq:{}",
+            seqs.iter()
+                .map(u32::to_string)
+                .collect::<Vec<_>>()
+                .join(",")
+        );
+        Split {
+            name,
+            seqs: Some(seqs),
+        }
     }
 
     pub fn preset(name: &str) -> Option<Split> {
@@ -43,7 +55,10 @@ impl Split {
             "td-val" => &TD_VAL,
             _ => return None,
         };
-        Some(Split { name: name.into(), seqs: Some(seqs.to_vec()) })
+        Some(Split {
+            name: name.into(),
+            seqs: Some(seqs.to_vec()),
+        })
     }
 
     /// Parse a preset name or `seq:<n>,<n>,…`.
@@ -52,12 +67,19 @@ impl Split {
         if let Some(s) = Split::preset(spec_t) {
             return Ok(s);
         }
-        let bad = |why: String| DataError::BadSplit { spec: spec.into(), why };
-        let list = spec_t.strip_prefix("seq:").ok_or_else(|| bad("not a preset name and no `seq:` prefix".into()))?;
+        let bad = |why: String| DataError::BadSplit {
+            spec: spec.into(),
+            why,
+        };
+        let list = spec_t
+            .strip_prefix("seq:")
+            .ok_or_else(|| bad("not a preset name and no `seq:` prefix".into()))?;
         let mut seqs = Vec::new();
         for part in list.split(',') {
             let p = part.trim();
-            let n = p.parse::<u32>().map_err(|_| bad(format!("{p:?} is not a sequence number")))?;
+            let n = p
+                .parse::<u32>()
+                .map_err(|_| bad(format!("{p:?} is not a sequence number")))?;
             if !seqs.contains(&n) {
                 seqs.push(n);
             }
@@ -115,7 +137,13 @@ mod tests {
         let s: Split = "seq:1, 5,16,5".parse().unwrap();
         assert_eq!(s.sequences(), Some(&[1, 5, 16][..]));
         assert_eq!(s.name(), "seq:1,5,16");
-        assert!(matches!(Split::parse("seq:1,x"), Err(DataError::BadSplit { .. })));
-        assert!(matches!(Split::parse("sd-test"), Err(DataError::BadSplit { .. })));
+        assert!(matches!(
+            Split::parse("seq:1,x"),
+            Err(DataError::BadSplit { .. })
+        ));
+        assert!(matches!(
+            Split::parse("sd-test"),
+            Err(DataError::BadSplit { .. })
+        ));
     }
 }

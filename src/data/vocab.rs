@@ -22,7 +22,9 @@ pub const MIN_FREQ: usize = 2;
 /// Characters that make up the 17 punctuation strings of SPEC §4.1 (`''`, `'`, ``` `` ```, `` ` ``,
 /// brackets (PTB -LRB- … -RCB-), `.`, `?`, `!`, `,`, `:`, `-`, `--`, `...`, `;`). Every one of
 /// the 17 is a run of these, so splitting them off and dropping them removes exactly those tokens.
-const PUNCTUATION: &[char] = &['\'', '`', '(', ')', '{', '}', '.', '?', '!', ',', ':', '-', ';'];
+const PUNCTUATION: &[char] = &[
+    '\'', '`', '(', ')', '{', '}', '.', '?', '!', ',', ':', '-', ';',
+];
 
 /// Caption → tokens (see module doc).
 pub fn tokenize(caption: &str) -> Vec<String> {
@@ -54,15 +56,25 @@ impl Vocab {
                 *counts.entry(t).or_default() += 1;
             }
         }
-        let mut words: Vec<(String, usize)> =
-            counts.into_iter().filter(|(w, n)| *n >= min_freq && !SPECIALS.contains(&w.as_str())).collect();
+        let mut words: Vec<(String, usize)> = counts
+            .into_iter()
+            .filter(|(w, n)| *n >= min_freq && !SPECIALS.contains(&w.as_str()))
+            .collect();
         words.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
-        let itos = SPECIALS.iter().map(|s| s.to_string()).chain(words.into_iter().map(|(w, _)| w)).collect();
+        let itos = SPECIALS
+            .iter()
+            .map(|s| s.to_string())
+            .chain(words.into_iter().map(|(w, _)| w))
+            .collect();
         Vocab::from_itos(itos)
     }
 
     pub fn from_itos(itos: Vec<String>) -> Vocab {
-        let stoi = itos.iter().enumerate().map(|(i, w)| (w.clone(), i as u32)).collect();
+        let stoi = itos
+            .iter()
+            .enumerate()
+            .map(|(i, w)| (w.clone(), i as u32))
+            .collect();
         Vocab { itos, stoi }
     }
 
@@ -92,13 +104,21 @@ impl Vocab {
         ids.iter()
             .take_while(|&&i| i != EOS)
             .filter(|&&i| i != BOS && i != PAD)
-            .map(|&i| self.itos.get(i as usize).map(String::as_str).unwrap_or(SPECIALS[0]))
+            .map(|&i| {
+                self.itos
+                    .get(i as usize)
+                    .map(String::as_str)
+                    .unwrap_or(SPECIALS[0])
+            })
             .collect::<Vec<_>>()
             .join(" ")
     }
 
     pub fn to_json(&self) -> String {
-        serde_json::to_string_pretty(&VocabFile { itos: self.itos.clone() }).expect("strings serialise")
+        serde_json::to_string_pretty(&VocabFile {
+            itos: self.itos.clone(),
+        })
+        .expect("strings serialise")
     }
 
     pub fn save(&self, path: &Path) -> Result<(), DataError> {
@@ -108,7 +128,10 @@ impl Vocab {
     /// Load a `{"itos": [...]}` file; the four specials must be at 0..3.
     pub fn load(path: &Path) -> Result<Vocab, DataError> {
         let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-        let bad = |why: String| DataError::BadVocab { path: path.into(), why };
+        let bad = |why: String| DataError::BadVocab {
+            path: path.into(),
+            why,
+        };
         let file: VocabFile = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
         if file.itos.len() < 4 || file.itos[..4] != SPECIALS {
             return Err(bad(format!("itos must start with {SPECIALS:?}")));
@@ -123,10 +146,46 @@ impl Vocab {
 
 /// The 41 tokens of SPEC §4.1 (the CIDA vocabulary the paper used), in its order.
 pub const PAPER_VOCAB: [&str; 41] = [
-    "<unk>", "<pad>", "<bos>", "<eos>", "is", "tissue", "forceps", "monopolar", "curved", "scissors", "bipolar",
-    "manipulating", "and", "are", "prograsp", "cutting", "idle", "retracting", "suction", "blood", "suctioning",
-    "cautery", "spatulated", "grasping", "dissector", "maryland", "cauterizing", "probe", "ultrasound", "sensing",
-    "vessels", "looping", "clipping", "stapler", "driver", "large", "needle", "applier", "clip", "stapling",
+    "<unk>",
+    "<pad>",
+    "<bos>",
+    "<eos>",
+    "is",
+    "tissue",
+    "forceps",
+    "monopolar",
+    "curved",
+    "scissors",
+    "bipolar",
+    "manipulating",
+    "and",
+    "are",
+    "prograsp",
+    "cutting",
+    "idle",
+    "retracting",
+    "suction",
+    "blood",
+    "suctioning",
+    "cautery",
+    "spatulated",
+    "grasping",
+    "dissector",
+    "maryland",
+    "cauterizing",
+    "probe",
+    "ultrasound",
+    "sensing",
+    "vessels",
+    "looping",
+    "clipping",
+    "stapler",
+    "driver",
+    "large",
+    "needle",
+    "applier",
+    "clip",
+    "stapling",
     "suturing",
 ];
 
@@ -136,18 +195,39 @@ mod tests {
 
     #[test]
     fn tokenizer_drops_punctuation() {
-        assert_eq!(tokenize("Bipolar Forceps is idle, suction is ... suctioning blood."), [
-            "bipolar", "forceps", "is", "idle", "suction", "is", "suctioning", "blood"
-        ]);
-        assert_eq!(tokenize("a -- b ; c (d) ``e'' `f'"), ["a", "b", "c", "d", "e", "f"]);
+        assert_eq!(
+            tokenize("Bipolar Forceps is idle, suction is ... suctioning blood."),
+            [
+                "bipolar",
+                "forceps",
+                "is",
+                "idle",
+                "suction",
+                "is",
+                "suctioning",
+                "blood"
+            ]
+        );
+        assert_eq!(
+            tokenize("a -- b ; c (d) ``e'' `f'"),
+            ["a", "b", "c", "d", "e", "f"]
+        );
     }
 
     #[test]
     fn ordering_frequency_then_alphabetical_with_min_freq() {
         // counts: is 4, tissue 3, zeta 2, alpha 2, beta 2, once 1
-        let corpus = ["zeta is tissue, alpha", "beta is tissue", "is alpha, once", "Zeta IS beta tissue."];
+        let corpus = [
+            "zeta is tissue, alpha",
+            "beta is tissue",
+            "is alpha, once",
+            "Zeta IS beta tissue.",
+        ];
         let v = Vocab::build(corpus.iter().copied(), 2);
-        assert_eq!(v.itos, ["<unk>", "<pad>", "<bos>", "<eos>", "is", "tissue", "alpha", "beta", "zeta"]);
+        assert_eq!(
+            v.itos,
+            ["<unk>", "<pad>", "<bos>", "<eos>", "is", "tissue", "alpha", "beta", "zeta"]
+        );
         assert_eq!(v.encode("alpha is once"), vec![BOS, 6, 4, UNK, EOS]);
         assert_eq!(v.decode(&[BOS, 6, 4, EOS, 5]), "alpha is");
         let v1 = Vocab::build(corpus.iter().copied(), 1);

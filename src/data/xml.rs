@@ -40,22 +40,47 @@ pub fn read_frame_xml(path: &Path) -> Result<FrameXml, Vec<DataError>> {
 
 /// Parse annotation text; `path` is only used to name the file in errors.
 pub fn parse_frame_xml(text: &str, path: &Path) -> Result<FrameXml, Vec<DataError>> {
-    let root = parse_tree(text).map_err(|m| vec![DataError::invalid(path, "document", Problem::MalformedXml(m))])?;
+    let root = parse_tree(text).map_err(|m| {
+        vec![DataError::invalid(
+            path,
+            "document",
+            Problem::MalformedXml(m),
+        )]
+    })?;
     let mut problems = Vec::new();
     let mut objects = Vec::new();
     let mut seen_instrument = false;
     let mut seen_tissue = false;
-    for (i, obj) in root.children.iter().filter(|c| c.name == "objects").enumerate() {
-        let at = |sub: &str| if sub.is_empty() { format!("objects[{i}]") } else { format!("objects[{i}]/{sub}") };
+    for (i, obj) in root
+        .children
+        .iter()
+        .filter(|c| c.name == "objects")
+        .enumerate()
+    {
+        let at = |sub: &str| {
+            if sub.is_empty() {
+                format!("objects[{i}]")
+            } else {
+                format!("objects[{i}]/{sub}")
+            }
+        };
         let class = match obj.child("name") {
             None => {
-                problems.push(DataError::invalid(path, at("name"), Problem::MissingElement));
+                problems.push(DataError::invalid(
+                    path,
+                    at("name"),
+                    Problem::MissingElement,
+                ));
                 None
             }
             Some(n) => match labels::node_class(&n.text) {
                 Some(c) => Some(c),
                 None => {
-                    problems.push(DataError::invalid(path, at("name"), Problem::UnknownClass(n.text.trim().to_string())));
+                    problems.push(DataError::invalid(
+                        path,
+                        at("name"),
+                        Problem::UnknownClass(n.text.trim().to_string()),
+                    ));
                     None
                 }
             },
@@ -74,7 +99,11 @@ pub fn parse_frame_xml(text: &str, path: &Path) -> Result<FrameXml, Vec<DataErro
         let interaction = match obj.child("interaction") {
             None if class == Some(labels::TISSUE) => Some(0),
             None => {
-                problems.push(DataError::invalid(path, at("interaction"), Problem::MissingElement));
+                problems.push(DataError::invalid(
+                    path,
+                    at("interaction"),
+                    Problem::MissingElement,
+                ));
                 None
             }
             Some(n) => match labels::interaction_class(&n.text) {
@@ -94,7 +123,11 @@ pub fn parse_frame_xml(text: &str, path: &Path) -> Result<FrameXml, Vec<DataErro
             Some(b) => read_box(b, path, &at, &mut problems),
         };
         if let (Some(class), Some(interaction), Some(bbox)) = (class, interaction, bbox) {
-            objects.push(Annotation { class, bbox, interaction });
+            objects.push(Annotation {
+                class,
+                bbox,
+                interaction,
+            });
         }
     }
     if root.children.iter().all(|c| c.name != "objects") {
@@ -102,7 +135,10 @@ pub fn parse_frame_xml(text: &str, path: &Path) -> Result<FrameXml, Vec<DataErro
     } else if !seen_tissue && problems.is_empty() {
         problems.push(DataError::invalid(path, "objects", Problem::NoTissue));
     }
-    let caption = root.child("caption").map(|c| c.text.trim().to_string()).filter(|c| !c.is_empty());
+    let caption = root
+        .child("caption")
+        .map(|c| c.text.trim().to_string())
+        .filter(|c| !c.is_empty());
     if problems.is_empty() {
         Ok(FrameXml { objects, caption })
     } else {
@@ -110,7 +146,12 @@ pub fn parse_frame_xml(text: &str, path: &Path) -> Result<FrameXml, Vec<DataErro
     }
 }
 
-fn read_box(b: &Element, path: &Path, at: &dyn Fn(&str) -> String, problems: &mut Vec<DataError>) -> Option<[i64; 4]> {
+fn read_box(
+    b: &Element,
+    path: &Path,
+    at: &dyn Fn(&str) -> String,
+    problems: &mut Vec<DataError>,
+) -> Option<[i64; 4]> {
     let mut out = [0i64; 4];
     let mut ok = true;
     for (k, name) in ["xmin", "ymin", "xmax", "ymax"].iter().enumerate() {
@@ -123,7 +164,11 @@ fn read_box(b: &Element, path: &Path, at: &dyn Fn(&str) -> String, problems: &mu
             Some(v) => match v.text.trim().parse::<i64>() {
                 Ok(x) => out[k] = x,
                 Err(_) => {
-                    problems.push(DataError::invalid(path, at(&el), Problem::NotAnInteger(v.text.trim().to_string())));
+                    problems.push(DataError::invalid(
+                        path,
+                        at(&el),
+                        Problem::NotAnInteger(v.text.trim().to_string()),
+                    ));
                     ok = false;
                 }
             },
@@ -134,10 +179,18 @@ fn read_box(b: &Element, path: &Path, at: &dyn Fn(&str) -> String, problems: &mu
     }
     let [x0, y0, x1, y1] = out;
     if x0 > x1 || y0 > y1 {
-        problems.push(DataError::invalid(path, at("bndbox"), Problem::InvertedBox(out)));
+        problems.push(DataError::invalid(
+            path,
+            at("bndbox"),
+            Problem::InvertedBox(out),
+        ));
         None
     } else if x0 == x1 || y0 == y1 {
-        problems.push(DataError::invalid(path, at("bndbox"), Problem::ZeroAreaBox(out)));
+        problems.push(DataError::invalid(
+            path,
+            at("bndbox"),
+            Problem::ZeroAreaBox(out),
+        ));
         None
     } else {
         Some(out)
@@ -150,16 +203,24 @@ fn parse_tree(text: &str) -> Result<Element, String> {
     let mut stack: Vec<Element> = vec![Element::default()];
     loop {
         let pos = reader.buffer_position();
-        let ev = reader.read_event().map_err(|e| format!("at byte {pos}: {e}"))?;
+        let ev = reader
+            .read_event()
+            .map_err(|e| format!("at byte {pos}: {e}"))?;
         match ev {
             Event::Start(s) => {
                 let name = String::from_utf8_lossy(s.local_name().as_ref()).into_owned();
-                stack.push(Element { name, ..Default::default() });
+                stack.push(Element {
+                    name,
+                    ..Default::default()
+                });
             }
             Event::Empty(s) => {
                 let name = String::from_utf8_lossy(s.local_name().as_ref()).into_owned();
                 let top = stack.last_mut().expect("stack never empty");
-                top.children.push(Element { name, ..Default::default() });
+                top.children.push(Element {
+                    name,
+                    ..Default::default()
+                });
             }
             Event::End(_) => {
                 let el = stack.pop().expect("checked end names");
@@ -170,14 +231,25 @@ fn parse_tree(text: &str) -> Result<Element, String> {
             }
             Event::Text(t) => {
                 let s = t.decode().map_err(|e| format!("at byte {pos}: {e}"))?;
-                stack.last_mut().expect("stack never empty").text.push_str(&s);
+                stack
+                    .last_mut()
+                    .expect("stack never empty")
+                    .text
+                    .push_str(&s);
             }
             Event::CData(t) => {
                 let s = t.decode().map_err(|e| format!("at byte {pos}: {e}"))?;
-                stack.last_mut().expect("stack never empty").text.push_str(&s);
+                stack
+                    .last_mut()
+                    .expect("stack never empty")
+                    .text
+                    .push_str(&s);
             }
             Event::GeneralRef(r) => {
-                let resolved = match r.resolve_char_ref().map_err(|e| format!("at byte {pos}: {e}"))? {
+                let resolved = match r
+                    .resolve_char_ref()
+                    .map_err(|e| format!("at byte {pos}: {e}"))?
+                {
                     Some(c) => c.to_string(),
                     None => {
                         let name = r.decode().map_err(|e| format!("at byte {pos}: {e}"))?;
@@ -186,14 +258,21 @@ fn parse_tree(text: &str) -> Result<Element, String> {
                             .to_string()
                     }
                 };
-                stack.last_mut().expect("stack never empty").text.push_str(&resolved);
+                stack
+                    .last_mut()
+                    .expect("stack never empty")
+                    .text
+                    .push_str(&resolved);
             }
             Event::Eof => break,
             _ => {}
         }
     }
     if stack.len() != 1 {
-        return Err(format!("unexpected end of file inside <{}>", stack.last().map(|e| e.name.as_str()).unwrap_or("")));
+        return Err(format!(
+            "unexpected end of file inside <{}>",
+            stack.last().map(|e| e.name.as_str()).unwrap_or("")
+        ));
     }
     let mut doc = stack.pop().expect("one element");
     match doc.children.len() {
@@ -205,12 +284,21 @@ fn parse_tree(text: &str) -> Result<Element, String> {
 
 /// Write an annotation file in the layout the reader expects (`<annotation>` root,
 /// `<filename>`, `<size>`, `<caption>`, then one `<objects>` per box, tissue first).
-pub fn frame_xml_string(filename: &str, width: u32, height: u32, objects: &[Annotation], caption: Option<&str>) -> String {
+pub fn frame_xml_string(
+    filename: &str,
+    width: u32,
+    height: u32,
+    objects: &[Annotation],
+    caption: Option<&str>,
+) -> String {
     let esc = |s: &str| quick_xml::escape::escape(s).into_owned();
     let mut s = String::with_capacity(256 + 200 * objects.len());
     s.push_str("<annotation>\n");
     let _ = writeln!(s, "  <filename>{}</filename>", esc(filename));
-    let _ = writeln!(s, "  <size><width>{width}</width><height>{height}</height><depth>3</depth></size>");
+    let _ = writeln!(
+        s,
+        "  <size><width>{width}</width><height>{height}</height><depth>3</depth></size>"
+    );
     if let Some(c) = caption {
         let _ = writeln!(s, "  <caption>{}</caption>", esc(c));
     }
@@ -222,7 +310,11 @@ pub fn frame_xml_string(filename: &str, width: u32, height: u32, objects: &[Anno
             s,
             "    <bndbox><xmin>{x0}</xmin><ymin>{y0}</ymin><xmax>{x1}</xmax><ymax>{y1}</ymax></bndbox>"
         );
-        let _ = writeln!(s, "    <interaction>{}</interaction>", labels::INTERACTIONS[o.interaction]);
+        let _ = writeln!(
+            s,
+            "    <interaction>{}</interaction>",
+            labels::INTERACTIONS[o.interaction]
+        );
         s.push_str("  </objects>\n");
     }
     s.push_str("</annotation>\n");
@@ -240,13 +332,30 @@ mod tests {
     #[test]
     fn writer_output_reads_back() {
         let objs = vec![
-            Annotation { class: 0, bbox: [0, 0, 99, 79], interaction: 0 },
-            Annotation { class: 4, bbox: [10, 20, 30, 40], interaction: 5 },
+            Annotation {
+                class: 0,
+                bbox: [0, 0, 99, 79],
+                interaction: 0,
+            },
+            Annotation {
+                class: 4,
+                bbox: [10, 20, 30, 40],
+                interaction: 5,
+            },
         ];
-        let s = frame_xml_string("frame000.png", 100, 80, &objs, Some("monopolar curved scissors is cutting tissue"));
+        let s = frame_xml_string(
+            "frame000.png",
+            100,
+            80,
+            &objs,
+            Some("monopolar curved scissors is cutting tissue"),
+        );
         let x = parse(&s).unwrap();
         assert_eq!(x.objects, objs);
-        assert_eq!(x.caption.as_deref(), Some("monopolar curved scissors is cutting tissue"));
+        assert_eq!(
+            x.caption.as_deref(),
+            Some("monopolar curved scissors is cutting tissue")
+        );
     }
 
     #[test]
@@ -275,6 +384,9 @@ mod tests {
     #[test]
     fn malformed_xml_is_reported() {
         let errs = parse("<a><objects></a>").unwrap_err();
-        assert!(matches!(errs[0].problem(), Some(Problem::MalformedXml(_))), "{errs:?}");
+        assert!(
+            matches!(errs[0].problem(), Some(Problem::MalformedXml(_))),
+            "{errs:?}"
+        );
     }
 }

@@ -22,7 +22,10 @@ pub fn caption(objects: &[Annotation]) -> String {
     groups
         .iter()
         .map(|(interaction, classes)| {
-            let names: Vec<String> = classes.iter().map(|&c| labels::instrument_words(c)).collect();
+            let names: Vec<String> = classes
+                .iter()
+                .map(|&c| labels::instrument_words(c))
+                .collect();
             let verb = labels::interaction_verb(*interaction);
             if names.len() == 1 {
                 format!("{} is {verb} tissue", names[0])
@@ -39,7 +42,11 @@ mod tests {
     use super::*;
 
     fn a(class: usize, interaction: usize) -> Annotation {
-        Annotation { class, bbox: [0, 0, 1, 1], interaction }
+        Annotation {
+            class,
+            bbox: [0, 0, 1, 1],
+            interaction,
+        }
     }
 
     #[test]
@@ -50,6 +57,9 @@ mod tests {
             "bipolar forceps and large needle driver are looping tissue, prograsp forceps is manipulating tissue"
         );
         assert_eq!(caption(&[a(0, 0)]), "");
-        assert_eq!(caption(&[a(0, 0), a(6, 7)]), "suction is suctioning blood tissue");
+        assert_eq!(
+            caption(&[a(0, 0), a(6, 7)]),
+            "suction is suctioning blood tissue"
+        );
     }
 }

@@ -82,7 +82,13 @@ pub struct SynthConfig {
 impl SynthConfig {
     /// 1280×1024 PNG, the EndoVis18 frame size.
     pub fn new(domain: Domain, seed: u64) -> SynthConfig {
-        SynthConfig { domain, width: 1280, height: 1024, seed, format: ImageFormat::Png }
+        SynthConfig {
+            domain,
+            width: 1280,
+            height: 1024,
+            seed,
+            format: ImageFormat::Png,
+        }
     }
 }
 
@@ -110,7 +116,9 @@ pub(crate) fn sequence_seed(cfg: &SynthConfig, seq_index: u32) -> u64 {
         Domain::Source => 0x5eed_0001u64,
         Domain::Target => 0x5eed_0002u64,
     };
-    let mut x = cfg.seed ^ d.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (seq_index as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    let mut x = cfg.seed
+        ^ d.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ (seq_index as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     x ^= x >> 31;
     x = x.wrapping_mul(0x94d0_49bb_1331_11eb);
     x ^ (x >> 29)
@@ -122,12 +130,18 @@ impl SequenceRenderer {
         let (w, h) = (cfg.width.max(32) as usize, cfg.height.max(32) as usize);
         let seed = sequence_seed(cfg, seq_index);
         let scene = scene::Scene::new(cfg.domain, w, h, frames, seed);
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7155_0e);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0071_550e);
         let bw = w + 2 * scene.margin[0].ceil() as usize + 2;
         let bh = h + 2 * scene.margin[1].ceil() as usize + 2;
         let base = tissue::TissueBase::generate(cfg.domain, bw, bh, scene.scale, &mut rng);
         let optics = render::Optics::new(cfg.domain, w, h);
-        SequenceRenderer { scene, base, optics, noise: noise::Noise::new(seed ^ 0xabc), frames }
+        SequenceRenderer {
+            scene,
+            base,
+            optics,
+            noise: noise::Noise::new(seed ^ 0xabc),
+            frames,
+        }
     }
 
     pub fn frames(&self) -> usize {
@@ -138,12 +152,20 @@ impl SequenceRenderer {
     pub fn frame(&self, t: usize) -> SynthFrame {
         let r = render::render_frame(&self.scene, &self.base, &self.optics, &self.noise, t);
         let caption = captions::caption(&r.objects);
-        SynthFrame { image: r.image, objects: r.objects, caption }
+        SynthFrame {
+            image: r.image,
+            objects: r.objects,
+            caption,
+        }
     }
 }
 
 /// The frames of one sequence, in order.
-pub fn render_sequence(cfg: &SynthConfig, seq_index: u32, frames: usize) -> impl Iterator<Item = SynthFrame> {
+pub fn render_sequence(
+    cfg: &SynthConfig,
+    seq_index: u32,
+    frames: usize,
+) -> impl Iterator<Item = SynthFrame> {
     let r = SequenceRenderer::new(cfg, seq_index, frames);
     (0..frames).map(move |t| r.frame(t))
 }

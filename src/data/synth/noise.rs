@@ -9,7 +9,9 @@ pub struct Noise {
 
 #[inline]
 fn hash(x: i32, y: i32, seed: u32) -> u32 {
-    let mut h = (x as u32).wrapping_mul(0x8da6_b343) ^ (y as u32).wrapping_mul(0xd816_3841) ^ seed.wrapping_mul(0xcb1a_b31f);
+    let mut h = (x as u32).wrapping_mul(0x8da6_b343)
+        ^ (y as u32).wrapping_mul(0xd816_3841)
+        ^ seed.wrapping_mul(0xcb1a_b31f);
     h ^= h >> 15;
     h = h.wrapping_mul(0x2c1b_3c6d);
     h ^= h >> 12;
@@ -24,7 +26,9 @@ fn unit(h: u32) -> f32 {
 
 impl Noise {
     pub fn new(seed: u64) -> Noise {
-        Noise { seed: (seed ^ (seed >> 32)) as u32 }
+        Noise {
+            seed: (seed ^ (seed >> 32)) as u32,
+        }
     }
 
     /// Smooth value noise in [0, 1] with unit lattice spacing.
@@ -81,7 +85,11 @@ pub fn lerp(a: f32, b: f32, t: f32) -> f32 {
 
 #[inline]
 pub fn mix3(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [lerp(a[0], b[0], t), lerp(a[1], b[1], t), lerp(a[2], b[2], t)]
+    [
+        lerp(a[0], b[0], t),
+        lerp(a[1], b[1], t),
+        lerp(a[2], b[2], t),
+    ]
 }
 
 #[cfg(test)]

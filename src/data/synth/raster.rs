@@ -56,22 +56,41 @@ impl Capsule {
         let (qx, qy) = (px - t * dx, py - t * dy);
         let dist = (qx * qx + qy * qy).sqrt();
         let side = if dx * py - dy * px >= 0.0 { 1.0 } else { -1.0 };
-        Hit { dist, side, radius: self.ra + (self.rb - self.ra) * t }
+        Hit {
+            dist,
+            side,
+            radius: self.ra + (self.rb - self.ra) * t,
+        }
     }
 
     pub fn translated(&self, d: [f32; 2]) -> Capsule {
-        Capsule { a: [self.a[0] + d[0], self.a[1] + d[1]], b: [self.b[0] + d[0], self.b[1] + d[1]], ..*self }
+        Capsule {
+            a: [self.a[0] + d[0], self.a[1] + d[1]],
+            b: [self.b[0] + d[0], self.b[1] + d[1]],
+            ..*self
+        }
     }
 }
 
 impl Canvas {
     pub fn new(w: usize, h: usize) -> Canvas {
-        Canvas { w, h, px: vec![[0.0; 3]; w * h] }
+        Canvas {
+            w,
+            h,
+            px: vec![[0.0; 3]; w * h],
+        }
     }
 
     /// Visit every pixel near `c` with its capsule geometry.
-    fn for_capsule(&mut self, c: &Capsule, pad: f32, mut f: impl FnMut(&mut [f32; 3], usize, f32, f32, f32)) {
-        let Some([x0, y0, x1, y1]) = c.bounds(self.w, self.h, pad) else { return };
+    fn for_capsule(
+        &mut self,
+        c: &Capsule,
+        pad: f32,
+        mut f: impl FnMut(&mut [f32; 3], usize, f32, f32, f32),
+    ) {
+        let Some([x0, y0, x1, y1]) = c.bounds(self.w, self.h, pad) else {
+            return;
+        };
         let (dx, dy) = (c.b[0] - c.a[0], c.b[1] - c.a[1]);
         let inv_len2 = 1.0 / (dx * dx + dy * dy).max(1e-6);
         for y in y0..y1 {
@@ -101,9 +120,8 @@ impl Canvas {
             let hq = (q - roll * 0.5).abs().min(1.0);
             let stripe = (1.0 - hq * hq).max(0.0).powi(m.shine);
             let s = m.spec * stripe;
-            for k in 0..3 {
-                let v = m.albedo[k] * diffuse + s;
-                p[k] += (v - p[k]) * cov;
+            for (c, a) in p.iter_mut().zip(m.albedo) {
+                *c += (a * diffuse + s - *c) * cov;
             }
             if let Some((buf, id)) = ids.as_mut() {
                 if cov >= 0.5 {
@@ -136,12 +154,26 @@ impl Canvas {
     /// A polyline of flat capsules.
     pub fn polyline(&mut self, pts: &[[f32; 2]], width: f32, colour: [f32; 3], alpha: f32) {
         for w in pts.windows(2) {
-            self.flat(&Capsule { a: w[0], b: w[1], ra: width * 0.5, rb: width * 0.5 }, colour, alpha);
+            self.flat(
+                &Capsule {
+                    a: w[0],
+                    b: w[1],
+                    ra: width * 0.5,
+                    rb: width * 0.5,
+                },
+                colour,
+                alpha,
+            );
         }
     }
 
     /// Apply `f(pixel, d)` to every pixel within `radius` of `c`, d = distance / radius in [0, 1).
-    pub fn disc(&mut self, c: [f32; 2], radius: f32, mut f: impl FnMut(&mut [f32; 3], f32, usize, usize)) {
+    pub fn disc(
+        &mut self,
+        c: [f32; 2],
+        radius: f32,
+        mut f: impl FnMut(&mut [f32; 3], f32, usize, usize),
+    ) {
         let x0 = (c[0] - radius).floor().max(0.0) as usize;
         let y0 = (c[1] - radius).floor().max(0.0) as usize;
         let x1 = ((c[0] + radius).ceil().max(0.0) as usize).min(self.w);
@@ -165,19 +197,19 @@ impl Canvas {
             let mut line = vec![[0.0f32; 3]; self.w];
             for y in 0..self.h {
                 let row = &mut self.px[y * self.w..(y + 1) * self.w];
-                blur_line(row, &mut line, rx, 1);
+                blur_line(row, &mut line, rx);
             }
         }
         if ry > 0 {
             let mut col = vec![[0.0f32; 3]; self.h];
             let mut line = vec![[0.0f32; 3]; self.h];
             for x in 0..self.w {
-                for y in 0..self.h {
-                    col[y] = self.px[y * self.w + x];
+                for (y, c) in col.iter_mut().enumerate() {
+                    *c = self.px[y * self.w + x];
                 }
-                blur_line(&mut col, &mut line, ry, 1);
-                for y in 0..self.h {
-                    self.px[y * self.w + x] = col[y];
+                blur_line(&mut col, &mut line, ry);
+                for (y, c) in col.iter().enumerate() {
+                    self.px[y * self.w + x] = *c;
                 }
             }
         }
@@ -185,7 +217,7 @@ impl Canvas {
 }
 
 /// Running-sum box filter of one line in place (`tmp` is scratch of the same length).
-fn blur_line(v: &mut [[f32; 3]], tmp: &mut [[f32; 3]], r: usize, _stride: usize) {
+fn blur_line(v: &mut [[f32; 3]], tmp: &mut [[f32; 3]], r: usize) {
     let n = v.len();
     let mut acc = [0.0f32; 3];
     let get = |i: isize| v[i.clamp(0, n as isize - 1) as usize];
@@ -196,12 +228,12 @@ fn blur_line(v: &mut [[f32; 3]], tmp: &mut [[f32; 3]], r: usize, _stride: usize)
         }
     }
     let inv = 1.0 / (2 * r + 1) as f32;
-    for i in 0..n {
-        tmp[i] = [acc[0] * inv, acc[1] * inv, acc[2] * inv];
+    for (i, out) in tmp.iter_mut().enumerate() {
+        *out = [acc[0] * inv, acc[1] * inv, acc[2] * inv];
         let add = get(i as isize + r as isize + 1);
         let sub = get(i as isize - r as isize);
-        for k in 0..3 {
-            acc[k] += add[k] - sub[k];
+        for ((a, p), q) in acc.iter_mut().zip(add).zip(sub) {
+            *a += p - q;
         }
     }
     v.copy_from_slice(tmp);

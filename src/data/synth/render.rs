@@ -16,8 +16,16 @@ use image::RgbImage;
 /// An instrument counts as visible when it owns at least this many pixels (in shaft radii²).
 const MIN_VISIBLE_R2: f32 = 0.5;
 
-const GOLD: Material = Material { albedo: [0.85, 0.70, 0.36], spec: 0.6, shine: 6 };
-const SILVER: Material = Material { albedo: [0.75, 0.76, 0.8], spec: 0.6, shine: 6 };
+const GOLD: Material = Material {
+    albedo: [0.85, 0.70, 0.36],
+    spec: 0.6,
+    shine: 6,
+};
+const SILVER: Material = Material {
+    albedo: [0.75, 0.76, 0.8],
+    spec: 0.6,
+    shine: 6,
+};
 
 /// Camera-fixed per-pixel factors: vignetting and the domain's white balance.
 pub struct Optics {
@@ -50,8 +58,16 @@ impl Optics {
             }
         }
         match domain {
-            Domain::Source => Optics { vignette, tint: [1.04, 0.98, 0.92], exposure: 1.12 },
-            Domain::Target => Optics { vignette, tint: [0.95, 1.0, 1.07], exposure: 1.15 },
+            Domain::Source => Optics {
+                vignette,
+                tint: [1.04, 0.98, 0.92],
+                exposure: 1.12,
+            },
+            Domain::Target => Optics {
+                vignette,
+                tint: [0.95, 1.0, 1.07],
+                exposure: 1.15,
+            },
         }
     }
 }
@@ -63,7 +79,13 @@ pub struct Rendered {
     pub objects: Vec<Annotation>,
 }
 
-pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &Noise, t: usize) -> Rendered {
+pub fn render_frame(
+    scene: &Scene,
+    base: &TissueBase,
+    optics: &Optics,
+    noise: &Noise,
+    t: usize,
+) -> Rendered {
     let (w, h) = (scene.w, scene.h);
     let tf = t as f32;
     let cam = scene.camera(tf);
@@ -73,7 +95,9 @@ pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &N
         let src = (y + oy) * base.w + ox;
         cv.px[y * w..(y + 1) * w].copy_from_slice(&base.px[src..src + w]);
     }
-    let tools: Vec<ToolState> = (0..scene.tracks.len()).filter_map(|i| scene.tool_state(i, t)).collect();
+    let tools: Vec<ToolState> = (0..scene.tracks.len())
+        .filter_map(|i| scene.tool_state(i, t))
+        .collect();
     let camf = [ox as f32, oy as f32];
     // Tissue pulled, pinched or pushed by the tip.
     for st in &tools {
@@ -81,7 +105,7 @@ pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &N
         let cp = contact_point(&tip, st.pose.radius);
         let r = st.pose.radius;
         let (radius, pull) = match st.interaction {
-            instruments::RETRACTION => (3.2 * r, -1.0 * r),
+            instruments::RETRACTION => (3.6 * r, -1.5 * r),
             instruments::GRASPING => (2.2 * r, -0.45 * r),
             instruments::TISSUE_MANIPULATION => (2.0 * r, 0.35 * r),
             _ => continue,
@@ -96,6 +120,29 @@ pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &N
             let k = 1.0 + 0.18 * f * (pull.abs() / r).min(1.0) * st.engage;
             *p = [c[0] * k, c[1] * k, c[2] * k];
         });
+    }
+    // Folds of tissue gathered by the pull: soft creases running back from the jaws.
+    for st in &tools {
+        let (len, spread) = match st.interaction {
+            instruments::RETRACTION => (2.8, 0.7),
+            instruments::GRASPING => (1.4, 0.45),
+            _ => continue,
+        };
+        let (_, tip) = parts(&st.pose);
+        let r = st.pose.radius;
+        let cp = contact_point(&tip, r);
+        let perp = [-tip.dir[1], tip.dir[0]];
+        for k in [-1.0f32, 0.0, 1.0] {
+            let a = offset(cp, perp, k * spread * r * 0.6);
+            let b = offset(offset(cp, tip.dir, -len * r), perp, k * spread * r * 1.6);
+            let crease = Capsule {
+                a,
+                b,
+                ra: 0.16 * r,
+                rb: 0.05 * r,
+            };
+            cv.shadow(&crease, 0.12 * r, 0.35 * st.engage);
+        }
     }
     draw_marks(&mut cv, scene, camf, tf);
     // Pressure at the contact point darkens the tissue around the tip.
@@ -121,11 +168,19 @@ pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &N
         let l = scene.light;
         for (i, part) in ps.iter().enumerate() {
             let shape = if i == 0 {
-                Capsule { a: offset(part.shape.a, l, 4.0 * r), b: offset(part.shape.b, l, tip_off), ..part.shape }
+                Capsule {
+                    a: offset(part.shape.a, l, 4.0 * r),
+                    b: offset(part.shape.b, l, tip_off),
+                    ..part.shape
+                }
             } else {
                 part.shape.translated([l[0] * tip_off, l[1] * tip_off])
             };
-            cv.shadow(&shape, (0.3 + 0.35 * st.pose.z) * r, 0.5 - 0.1 * st.pose.z.min(2.0));
+            cv.shadow(
+                &shape,
+                (0.3 + 0.35 * st.pose.z) * r,
+                0.5 - 0.1 * st.pose.z.min(2.0),
+            );
         }
     }
     // Instruments, back to front, each marking the pixels it owns.
@@ -134,7 +189,12 @@ pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &N
         let (ps, tip) = parts(&st.pose);
         let id = st.track as u8 + 1;
         for part in &ps {
-            cv.capsule(&part.shape, &part.material, st.pose.roll, Some((&mut ids, id)));
+            cv.capsule(
+                &part.shape,
+                &part.material,
+                st.pose.roll,
+                Some((&mut ids, id)),
+            );
         }
         draw_held(&mut cv, scene, st, &tip, camf);
     }
@@ -150,7 +210,11 @@ pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &N
         let e = st.engage;
         // A billowing plume rising from the tip: grey-white, textured, drifting upwards.
         cv.disc(origin, 5.5 * r, |p, d, x, y| {
-            let n = noise.fbm(x as f32 / (1.4 * r), (y as f32 + tf * 4.0 * scene.scale) / (1.4 * r), 4);
+            let n = noise.fbm(
+                x as f32 / (1.4 * r),
+                (y as f32 + tf * 4.0 * scene.scale) / (1.4 * r),
+                4,
+            );
             let a = e * (1.0 - d * d).powf(1.5) * (0.35 + 0.65 * smoothstep(0.3, 0.6, n));
             *p = mix3(*p, [0.80, 0.80, 0.79], a.min(0.92));
         });
@@ -188,7 +252,13 @@ pub fn render_frame(scene: &Scene, base: &TissueBase, optics: &Optics, noise: &N
 }
 
 /// Tissue box (organ region in the window) first, then each visible instrument's owned extent.
-fn boxes(scene: &Scene, base: &TissueBase, ids: &[u8], tools: &[ToolState], o: [usize; 2]) -> Vec<Annotation> {
+fn boxes(
+    scene: &Scene,
+    base: &TissueBase,
+    ids: &[u8],
+    tools: &[ToolState],
+    o: [usize; 2],
+) -> Vec<Annotation> {
     let (w, h) = (scene.w, scene.h);
     let mut out = Vec::new();
     let (mut tx0, mut ty0, mut tx1, mut ty1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
@@ -208,7 +278,11 @@ fn boxes(scene: &Scene, base: &TissueBase, ids: &[u8], tools: &[ToolState], o: [
         // Organ out of view: the visible tissue is the whole frame.
         (tx0, ty0, tx1, ty1) = (0, 0, w as i64 - 1, h as i64 - 1);
     }
-    out.push(Annotation { class: labels::TISSUE, bbox: [tx0, ty0, tx1, ty1], interaction: 0 });
+    out.push(Annotation {
+        class: labels::TISSUE,
+        bbox: [tx0, ty0, tx1, ty1],
+        interaction: 0,
+    });
     let n = scene.tracks.len();
     let mut ext = vec![(usize::MAX, usize::MAX, 0usize, 0usize, 0usize); n];
     for y in 0..h {
@@ -230,7 +304,11 @@ fn boxes(scene: &Scene, base: &TissueBase, ids: &[u8], tools: &[ToolState], o: [
         if (e.4 as f32) < min_px.max(12.0) || e.2 <= e.0 || e.3 <= e.1 {
             continue;
         }
-        out.push(Annotation { class: st.pose.class, bbox: [e.0 as i64, e.1 as i64, e.2 as i64, e.3 as i64], interaction: st.interaction });
+        out.push(Annotation {
+            class: st.pose.class,
+            bbox: [e.0 as i64, e.1 as i64, e.2 as i64, e.3 as i64],
+            interaction: st.interaction,
+        });
     }
     out
 }
@@ -240,7 +318,11 @@ fn draw_marks(cv: &mut Canvas, scene: &Scene, cam: [f32; 2], t: f32) {
         if t < m.appear as f32 || m.vanish.is_some_and(|v| t >= v as f32) {
             continue;
         }
-        let grow = if m.full > m.appear { smoothstep(m.appear as f32, m.full as f32, t).max(0.3) } else { 1.0 };
+        let grow = if m.full > m.appear {
+            smoothstep(m.appear as f32, m.full as f32, t).max(0.3)
+        } else {
+            1.0
+        };
         let pos = [m.pos[0] - cam[0], m.pos[1] - cam[1]];
         let perp = [-m.dir[1], m.dir[0]];
         let s = m.size;
@@ -252,7 +334,11 @@ fn draw_marks(cv: &mut Canvas, scene: &Scene, cam: [f32; 2], t: f32) {
                     if dd < 1.0 {
                         *p = mix3(*p, [0.13, 0.07, 0.05], 0.85 * (1.0 - dd * dd));
                     } else {
-                        *p = mix3(*p, [0.92, 0.86, 0.74], 0.55 * (1.0 - (dd - 1.17).abs() / 0.18).max(0.0));
+                        *p = mix3(
+                            *p,
+                            [0.92, 0.86, 0.74],
+                            0.55 * (1.0 - (dd - 1.17).abs() / 0.18).max(0.0),
+                        );
                     }
                 });
             }
@@ -260,13 +346,29 @@ fn draw_marks(cv: &mut Canvas, scene: &Scene, cam: [f32; 2], t: f32) {
                 let len = s * grow;
                 let a = offset(pos, m.dir, -0.3 * len);
                 let b = offset(pos, m.dir, 0.7 * len);
-                cv.disc(pos, 0.5 * len, |p, d, _, _| *p = mix3(*p, [0.45, 0.03, 0.04], 0.45 * (1.0 - d)));
-                cv.flat(&Capsule { a, b, ra: 0.09 * s, rb: 0.05 * s }, [0.22, 0.01, 0.02], 0.95);
+                cv.disc(pos, 0.5 * len, |p, d, _, _| {
+                    *p = mix3(*p, [0.45, 0.03, 0.04], 0.45 * (1.0 - d))
+                });
+                cv.flat(
+                    &Capsule {
+                        a,
+                        b,
+                        ra: 0.09 * s,
+                        rb: 0.05 * s,
+                    },
+                    [0.22, 0.01, 0.02],
+                    0.95,
+                );
             }
             MarkKind::Clip => {
                 for sgn in [-1.0f32, 1.0] {
                     let d = rotate(perp, sgn * 0.18);
-                    let c = Capsule { a: pos, b: offset(pos, d, 0.9 * s), ra: 0.08 * s, rb: 0.07 * s };
+                    let c = Capsule {
+                        a: pos,
+                        b: offset(pos, d, 0.9 * s),
+                        ra: 0.08 * s,
+                        rb: 0.07 * s,
+                    };
                     cv.capsule(&c, &GOLD, 0.0, None);
                 }
             }
@@ -274,8 +376,17 @@ fn draw_marks(cv: &mut Canvas, scene: &Scene, cam: [f32; 2], t: f32) {
                 let n = 7;
                 for row in [-0.35f32, 0.35] {
                     for i in 0..n {
-                        let c0 = offset(offset(pos, m.dir, -s * (0.1 + 0.8 * i as f32 / n as f32)), perp, row * scene.scale * 34.0);
-                        let c = Capsule { a: offset(c0, m.dir, -5.0 * scene.scale), b: offset(c0, m.dir, 5.0 * scene.scale), ra: 1.6 * scene.scale, rb: 1.6 * scene.scale };
+                        let c0 = offset(
+                            offset(pos, m.dir, -s * (0.1 + 0.8 * i as f32 / n as f32)),
+                            perp,
+                            row * scene.scale * 34.0,
+                        );
+                        let c = Capsule {
+                            a: offset(c0, m.dir, -5.0 * scene.scale),
+                            b: offset(c0, m.dir, 5.0 * scene.scale),
+                            ra: 1.6 * scene.scale,
+                            rb: 1.6 * scene.scale,
+                        };
                         cv.capsule(&c, &SILVER, 0.0, None);
                     }
                 }
@@ -284,7 +395,12 @@ fn draw_marks(cv: &mut Canvas, scene: &Scene, cam: [f32; 2], t: f32) {
                 let col = scene.thread_colour;
                 for i in 0..3 {
                     let c = offset(pos, m.dir, (i as f32 - 1.0) * 0.5 * s);
-                    cv.polyline(&[offset(c, perp, -0.3 * s), offset(c, perp, 0.3 * s)], 0.09 * s, col, 0.95);
+                    cv.polyline(
+                        &[offset(c, perp, -0.3 * s), offset(c, perp, 0.3 * s)],
+                        0.09 * s,
+                        col,
+                        0.95,
+                    );
                 }
             }
             MarkKind::BloodPool => {
@@ -298,9 +414,15 @@ fn draw_marks(cv: &mut Canvas, scene: &Scene, cam: [f32; 2], t: f32) {
                     let c = mix3([0.30, 0.01, 0.02], [0.55, 0.04, 0.05], d * d);
                     *p = mix3(*p, c, 0.95 * smoothstep(1.0, 0.85, d));
                 });
-                for (hx, hy, hr) in [(-0.35f32, -0.3f32, 0.2f32), (0.25, -0.45, 0.1), (0.1, 0.3, 0.08)] {
+                for (hx, hy, hr) in [
+                    (-0.35f32, -0.3f32, 0.2f32),
+                    (0.25, -0.45, 0.1),
+                    (0.1, 0.3, 0.08),
+                ] {
                     let hl = [pos[0] + hx * r, pos[1] + hy * r];
-                    cv.disc(hl, hr * r, |p, d, _, _| *p = mix3(*p, [1.0, 0.93, 0.93], 0.8 * (1.0 - d) * (1.0 - d)));
+                    cv.disc(hl, hr * r, |p, d, _, _| {
+                        *p = mix3(*p, [1.0, 0.93, 0.93], 0.8 * (1.0 - d) * (1.0 - d))
+                    });
                 }
             }
         }
@@ -308,7 +430,13 @@ fn draw_marks(cv: &mut Canvas, scene: &Scene, cam: [f32; 2], t: f32) {
 }
 
 /// Things held by or wound around the tip (not part of the instrument's box).
-fn draw_held(cv: &mut Canvas, scene: &Scene, st: &ToolState, tip: &instruments::TipFrame, cam: [f32; 2]) {
+fn draw_held(
+    cv: &mut Canvas,
+    scene: &Scene,
+    st: &ToolState,
+    tip: &instruments::TipFrame,
+    cam: [f32; 2],
+) {
     let r = st.pose.radius;
     let d = tip.dir;
     let perp = [-d[1], d[0]];
@@ -319,13 +447,23 @@ fn draw_held(cv: &mut Canvas, scene: &Scene, st: &ToolState, tip: &instruments::
             let pts: Vec<[f32; 2]> = (0..=28)
                 .map(|i| {
                     let a = i as f32 / 28.0 * std::f32::consts::TAU;
-                    offset(offset(c, d, a.cos() * 0.45 * tip.jaw_len), perp, a.sin() * 0.75 * r)
+                    offset(
+                        offset(c, d, a.cos() * 0.45 * tip.jaw_len),
+                        perp,
+                        a.sin() * 0.75 * r,
+                    )
                 })
                 .collect();
             cv.polyline(&pts, 0.12 * r, col, 0.95);
-            let anchor = [st.seg_pin[0] - cam[0] + perp[0] * 3.0 * r, st.seg_pin[1] - cam[1] + perp[1] * 3.0 * r];
+            let anchor = [
+                st.seg_pin[0] - cam[0] + perp[0] * 3.0 * r,
+                st.seg_pin[1] - cam[1] + perp[1] * 3.0 * r,
+            ];
             let start = offset(c, perp, 0.75 * r);
-            let mid = [(start[0] + anchor[0]) * 0.5 + d[0] * r, (start[1] + anchor[1]) * 0.5 + d[1] * r];
+            let mid = [
+                (start[0] + anchor[0]) * 0.5 + d[0] * r,
+                (start[1] + anchor[1]) * 0.5 + d[1] * r,
+            ];
             cv.polyline(&[start, mid, anchor], 0.1 * r, col, 0.9);
         }
         instruments::SUTURING => {
@@ -338,18 +476,40 @@ fn draw_held(cv: &mut Canvas, scene: &Scene, st: &ToolState, tip: &instruments::
                 })
                 .collect();
             for w in pts.windows(2) {
-                let cap = Capsule { a: w[0], b: w[1], ra: 0.07 * r, rb: 0.07 * r };
+                let cap = Capsule {
+                    a: w[0],
+                    b: w[1],
+                    ra: 0.07 * r,
+                    rb: 0.07 * r,
+                };
                 cv.capsule(&cap, &SILVER, 0.0, None);
             }
             let tail = pts[pts.len() - 1];
-            let anchor = [st.seg_pin[0] - cam[0] - d[0] * 2.0 * r, st.seg_pin[1] - cam[1] - d[1] * 2.0 * r + 2.5 * r];
-            cv.polyline(&[tail, [(tail[0] + anchor[0]) * 0.5, (tail[1] + anchor[1]) * 0.5 + r], anchor], 0.09 * r, col, 0.9);
+            let anchor = [
+                st.seg_pin[0] - cam[0] - d[0] * 2.0 * r,
+                st.seg_pin[1] - cam[1] - d[1] * 2.0 * r + 2.5 * r,
+            ];
+            cv.polyline(
+                &[
+                    tail,
+                    [(tail[0] + anchor[0]) * 0.5, (tail[1] + anchor[1]) * 0.5 + r],
+                    anchor,
+                ],
+                0.09 * r,
+                col,
+                0.9,
+            );
         }
         instruments::CLIPPING if st.phase < 0.5 => {
             for sgn in [-1.0f32, 1.0] {
                 let dir = rotate(d, sgn * st.pose.open * 0.2);
                 let a = offset(tip.jaw_base, d, 0.25 * tip.jaw_len);
-                let cap = Capsule { a, b: offset(a, dir, 0.6 * tip.jaw_len), ra: 0.1 * r, rb: 0.08 * r };
+                let cap = Capsule {
+                    a,
+                    b: offset(a, dir, 0.6 * tip.jaw_len),
+                    ra: 0.1 * r,
+                    rb: 0.08 * r,
+                };
                 cv.capsule(&cap, &GOLD, 0.0, None);
             }
         }
@@ -362,9 +522,15 @@ fn finish(cv: &Canvas, scene: &Scene, optics: &Optics, noise: &Noise, t: usize) 
     let (w, h) = (scene.w, scene.h);
     let haze = scene.haze(t as f32);
     let gain = optics.exposure * (1.0 + 0.05 * (0.07 * t as f32 + scene.gain_phase).sin());
-    let tint = [optics.tint[0] * gain, optics.tint[1] * gain, optics.tint[2] * gain];
+    let tint = [
+        optics.tint[0] * gain,
+        optics.tint[1] * gain,
+        optics.tint[2] * gain,
+    ];
     let mut buf = vec![0u8; w * h * 3];
-    let mut state = (t as u32).wrapping_mul(0x9e37_79b9) ^ 0x1234_5678 ^ (noise.white(0, 0, t as u32) * 1e9) as u32;
+    let mut state = (t as u32).wrapping_mul(0x9e37_79b9)
+        ^ 0x1234_5678
+        ^ (noise.white(0, 0, t as u32) * 1e9) as u32;
     for y in 0..h {
         let hz = haze * (1.0 - 0.5 * y as f32 / h as f32);
         for x in 0..w {

@@ -2,7 +2,9 @@
 //! segments, and the marks they leave on the tissue. Everything is a pure function of the
 //! frame index, so frames can be rendered in any order (in parallel) and still play as video.
 
-use super::instruments::{self, allowed_interactions, contact_point, instrument_pool, needs_contact, parts, Pose};
+use super::instruments::{
+    self, allowed_interactions, contact_point, instrument_pool, needs_contact, parts, Pose,
+};
 use super::noise::{lerp, smoothstep};
 use super::Domain;
 use rand::{Rng, SeedableRng};
@@ -164,7 +166,10 @@ impl Scene {
             h,
             scale,
             margin,
-            cam_amp: [margin[0] * rng.random_range(0.3..0.6), margin[1] * rng.random_range(0.3..0.6)],
+            cam_amp: [
+                margin[0] * rng.random_range(0.3..0.6),
+                margin[1] * rng.random_range(0.3..0.6),
+            ],
             cam_freq: [rng.random_range(0.01..0.03), rng.random_range(0.01..0.03)],
             cam_phase: [rng.random_range(0.0..6.3), rng.random_range(0.0..6.3)],
             pans: Vec::new(),
@@ -174,7 +179,11 @@ impl Scene {
             marks: Vec::new(),
             light: [la.cos(), la.sin()],
             gain_phase: rng.random_range(0.0..6.3),
-            thread_colour: if rng.random_bool(0.5) { [0.45, 0.22, 0.62] } else { [0.22, 0.55, 0.32] },
+            thread_colour: if rng.random_bool(0.5) {
+                [0.45, 0.22, 0.62]
+            } else {
+                [0.22, 0.55, 0.32]
+            },
         };
         // Camera pans, defocus and glare: one stream each, so the number of events (which
         // depends on the sequence length) never shifts another stream.
@@ -185,7 +194,11 @@ impl Scene {
             let len = ev.random_range(5..12);
             let ang: f32 = ev.random_range(0.0..std::f32::consts::TAU);
             let mag = ev.random_range(0.02..0.045) * wf;
-            scene.pans.push(Pan { start: t, len, delta: [ang.cos() * mag, ang.sin() * mag] });
+            scene.pans.push(Pan {
+                start: t,
+                len,
+                delta: [ang.cos() * mag, ang.sin() * mag],
+            });
             t += len + ev.random_range(40..160);
         }
         let mut ev = ChaCha8Rng::seed_from_u64(rng.random());
@@ -199,9 +212,18 @@ impl Scene {
         let mut t = ev.random_range(0..60);
         while t < frames {
             let len = ev.random_range(4..18);
-            let pos = [ev.random_range(0.15..0.85) * wf, ev.random_range(0.15..0.85) * hf];
+            let pos = [
+                ev.random_range(0.15..0.85) * wf,
+                ev.random_range(0.15..0.85) * hf,
+            ];
             let radius = ev.random_range(0.06..0.18) * wf;
-            scene.glares.push(Flash { start: t, len, pos, radius, strength: ev.random_range(0.25..0.6) });
+            scene.glares.push(Flash {
+                start: t,
+                len,
+                pos,
+                radius,
+                strength: ev.random_range(0.25..0.6),
+            });
             t += len + ev.random_range(30..140);
         }
         for (i, &class) in classes.iter().enumerate() {
@@ -217,7 +239,8 @@ impl Scene {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (wf, hf) = (self.w as f32, self.h as f32);
         // Tools enter from different sides: spread the entry angles around the frame.
-        let base_ang = std::f32::consts::TAU * (i as f32 + rng.random_range(0.0..0.6)) / n as f32 + 0.4;
+        let base_ang =
+            std::f32::consts::TAU * (i as f32 + rng.random_range(0.0..0.6)) / n as f32 + 0.4;
         let ang = base_ang + rng.random_range(-0.3..0.3);
         let reach = 0.5 * (wf * wf + hf * hf).sqrt() * rng.random_range(1.05..1.25);
         let entry = [wf * 0.5 + ang.cos() * reach, hf * 0.5 + ang.sin() * reach];
@@ -231,11 +254,22 @@ impl Scene {
             class,
             radius,
             entry,
-            entry_wobble: [rng.random_range(0.0..0.03) * wf, rng.random_range(0.0..0.03) * hf],
+            entry_wobble: [
+                rng.random_range(0.0..0.03) * wf,
+                rng.random_range(0.0..0.03) * hf,
+            ],
             centre,
-            amp: [rng.random_range(0.05..0.14) * wf, rng.random_range(0.05..0.14) * hf],
+            amp: [
+                rng.random_range(0.05..0.14) * wf,
+                rng.random_range(0.05..0.14) * hf,
+            ],
             freq: [rng.random_range(0.012..0.03), rng.random_range(0.012..0.03)],
-            phase: [rng.random_range(0.0..6.3), rng.random_range(0.0..6.3), rng.random_range(0.0..6.3), rng.random_range(0.0..6.3)],
+            phase: [
+                rng.random_range(0.0..6.3),
+                rng.random_range(0.0..6.3),
+                rng.random_range(0.0..6.3),
+                rng.random_range(0.0..6.3),
+            ],
             segments: Vec::new(),
         };
         let choices = allowed_interactions(class, self.domain);
@@ -261,7 +295,12 @@ impl Scene {
             let mid = (t + len / 2) as f32;
             let free = track.free_tip(mid);
             let cam = self.camera(mid);
-            track.segments.push(Segment { start: t, len, kind, pin_base: [free[0] + cam[0], free[1] + cam[1]] });
+            track.segments.push(Segment {
+                start: t,
+                len,
+                kind,
+                pin_base: [free[0] + cam[0], free[1] + cam[1]],
+            });
             t += len;
         }
         track
@@ -276,27 +315,60 @@ impl Scene {
                     continue;
                 }
                 let mid = seg.start + seg.len / 2;
-                let Some(st) = self.tool_state(ti, mid) else { continue };
+                let Some(st) = self.tool_state(ti, mid) else {
+                    continue;
+                };
                 let (_, tip) = parts(&st.pose);
                 let cam = self.camera(mid as f32);
                 let cp = contact_point(&tip, tr.radius);
                 let pos = [cp[0] + cam[0], cp[1] + cam[1]];
                 let r = tr.radius;
-                let mk = |kind, appear: usize, full: usize, size, vanish| Mark { kind, pos, dir: tip.dir, size, appear, full, vanish };
+                let mk = |kind, appear: usize, full: usize, size, vanish| Mark {
+                    kind,
+                    pos,
+                    dir: tip.dir,
+                    size,
+                    appear,
+                    full,
+                    vanish,
+                };
                 match k {
                     instruments::CAUTERIZATION => {
                         // Centred a little beyond the tip so the burn shows around it.
-                        let mut m = mk(MarkKind::Char, seg.start + 8, seg.start + 30, 1.0 * r, None);
+                        let mut m =
+                            mk(MarkKind::Char, seg.start + 8, seg.start + 30, 1.0 * r, None);
                         m.pos = [pos[0] + tip.dir[0] * 0.5 * r, pos[1] + tip.dir[1] * 0.5 * r];
                         marks.push(m)
                     }
-                    instruments::CUTTING => marks.push(mk(MarkKind::Incision, seg.start + 8, seg.end(), 1.6 * r, None)),
+                    instruments::CUTTING => marks.push(mk(
+                        MarkKind::Incision,
+                        seg.start + 8,
+                        seg.end(),
+                        1.6 * r,
+                        None,
+                    )),
                     instruments::CLIPPING => marks.push(mk(MarkKind::Clip, mid, mid, r, None)),
-                    instruments::STAPLE => marks.push(mk(MarkKind::Staples, seg.start + seg.len / 3, seg.start + seg.len / 3, tip.jaw_len, None)),
-                    instruments::SUTURING => marks.push(mk(MarkKind::Stitch, seg.start + seg.len * 2 / 3, seg.start + seg.len * 2 / 3, r, None)),
-                    instruments::SUCTION => {
-                        marks.push(mk(MarkKind::BloodPool, seg.start.saturating_sub(POOL_LEAD), seg.start, 2.8 * r, Some(seg.end())))
-                    }
+                    instruments::STAPLE => marks.push(mk(
+                        MarkKind::Staples,
+                        seg.start + seg.len / 3,
+                        seg.start + seg.len / 3,
+                        tip.jaw_len,
+                        None,
+                    )),
+                    instruments::SUTURING => marks.push(mk(
+                        MarkKind::Stitch,
+                        seg.start + seg.len * 2 / 3,
+                        seg.start + seg.len * 2 / 3,
+                        r,
+                        None,
+                    )),
+                    instruments::SUCTION => marks.push(mk(
+                        MarkKind::BloodPool,
+                        seg.start.saturating_sub(POOL_LEAD),
+                        seg.start,
+                        2.8 * r,
+                        Some(seg.end()),
+                    )),
                     _ => {}
                 }
             }
@@ -306,17 +378,25 @@ impl Scene {
 
     /// Frame origin in tissue-canvas coordinates.
     pub fn camera(&self, t: f32) -> [f32; 2] {
-        let mut c = [0.0f32; 2];
-        for k in 0..2 {
-            c[k] = self.margin[k] + self.cam_amp[k] * (self.cam_freq[k] * t + self.cam_phase[k]).sin();
-        }
+        let wander = |k: usize| {
+            self.margin[k] + self.cam_amp[k] * (self.cam_freq[k] * t + self.cam_phase[k]).sin()
+        };
+        let mut c = [wander(0), wander(1)];
         for p in &self.pans {
             // Alternate directions so the pans do not drift the view away.
-            let k = smoothstep(p.start as f32, (p.start + p.len) as f32, t) - smoothstep((p.start + p.len + 30) as f32, (p.start + p.len + 90) as f32, t);
+            let k = smoothstep(p.start as f32, (p.start + p.len) as f32, t)
+                - smoothstep(
+                    (p.start + p.len + 30) as f32,
+                    (p.start + p.len + 90) as f32,
+                    t,
+                );
             c[0] += p.delta[0] * k;
             c[1] += p.delta[1] * k;
         }
-        [c[0].clamp(0.0, 2.0 * self.margin[0]), c[1].clamp(0.0, 2.0 * self.margin[1])]
+        [
+            c[0].clamp(0.0, 2.0 * self.margin[0]),
+            c[1].clamp(0.0, 2.0 * self.margin[1]),
+        ]
     }
 
     /// Camera speed in pixels per frame (for motion blur).
@@ -350,7 +430,8 @@ impl Scene {
         let tf = t as f32;
         let local = (t - seg.start) as f32;
         let phase = local / seg.len as f32;
-        let ease = smoothstep(0.0, EASE, local + 1.0) * smoothstep(0.0, EASE, (seg.end() - t) as f32);
+        let ease =
+            smoothstep(0.0, EASE, local + 1.0) * smoothstep(0.0, EASE, (seg.end() - t) as f32);
         let free = tr.free_tip(tf);
         let entry = [
             tr.entry[0] + tr.entry_wobble[0] * (0.01 * tf + tr.phase[2]).sin(),
@@ -359,19 +440,39 @@ impl Scene {
         let hover = 0.9 + 0.4 * (0.05 * tf + tr.phase[0]).sin();
         let (tip, z, interaction, engage) = match seg.kind {
             Kind::Away => {
-                let back = [entry[0] + (free[0] - entry[0]) * 0.15, entry[1] + (free[1] - entry[1]) * 0.15];
-                ([lerp(free[0], back[0], ease), lerp(free[1], back[1], ease)], hover + 1.0, instruments::IDLE, 0.0)
+                let back = [
+                    entry[0] + (free[0] - entry[0]) * 0.15,
+                    entry[1] + (free[1] - entry[1]) * 0.15,
+                ];
+                (
+                    [lerp(free[0], back[0], ease), lerp(free[1], back[1], ease)],
+                    hover + 1.0,
+                    instruments::IDLE,
+                    0.0,
+                )
             }
             Kind::Act(k) if needs_contact(k) => {
                 let cam = self.camera(tf);
                 let pin = [seg.pin_base[0] - cam[0], seg.pin_base[1] - cam[1]];
                 let jitter = 0.04 * tr.radius;
-                let pin = [pin[0] + jitter * (0.3 * tf).sin(), pin[1] + jitter * (0.37 * tf).cos()];
-                ([lerp(free[0], pin[0], ease), lerp(free[1], pin[1], ease)], hover * (1.0 - ease), k, ease)
+                let pin = [
+                    pin[0] + jitter * (0.3 * tf).sin(),
+                    pin[1] + jitter * (0.37 * tf).cos(),
+                ];
+                (
+                    [lerp(free[0], pin[0], ease), lerp(free[1], pin[1], ease)],
+                    hover * (1.0 - ease),
+                    k,
+                    ease,
+                )
             }
             Kind::Act(k) => (free, hover, k, 0.0),
         };
-        let interaction = if matches!(seg.kind, Kind::Act(_)) { interaction } else { instruments::IDLE };
+        let interaction = if matches!(seg.kind, Kind::Act(_)) {
+            interaction
+        } else {
+            instruments::IDLE
+        };
         let open = match interaction {
             instruments::GRASPING => lerp(0.8, 0.05, smoothstep(3.0, 12.0, local)),
             instruments::RETRACTION => 0.05,
@@ -397,7 +498,15 @@ impl Scene {
             roll: 0.6 * (0.017 * tf + tr.phase[3]).sin(),
             radius: tr.radius,
         };
-        Some(ToolState { track: ti, pose, interaction, engage, phase, local, seg_pin: seg.pin_base })
+        Some(ToolState {
+            track: ti,
+            pose,
+            interaction,
+            engage,
+            phase,
+            local,
+            seg_pin: seg.pin_base,
+        })
     }
 }
 

@@ -85,13 +85,30 @@ struct Vessel {
     width: Vec<f32>,
 }
 
-fn grow_vessels(rng: &mut ChaCha8Rng, w: f32, h: f32, s: f32, count: usize, base_width: f32) -> Vec<Vessel> {
+fn grow_vessels(
+    rng: &mut ChaCha8Rng,
+    w: f32,
+    h: f32,
+    s: f32,
+    count: usize,
+    base_width: f32,
+) -> Vec<Vessel> {
     let mut out = Vec::new();
     let mut stack: Vec<([f32; 2], f32, f32, usize)> = (0..count)
-        .map(|_| ([rng.random_range(0.0..w), rng.random_range(0.0..h)], rng.random_range(0.0..std::f32::consts::TAU), base_width * rng.random_range(0.6..1.3) * s, 0))
+        .map(|_| {
+            (
+                [rng.random_range(0.0..w), rng.random_range(0.0..h)],
+                rng.random_range(0.0..std::f32::consts::TAU),
+                base_width * rng.random_range(0.6..1.3) * s,
+                0,
+            )
+        })
         .collect();
     while let Some((mut p, mut ang, mut wd, depth)) = stack.pop() {
-        let mut v = Vessel { pts: vec![p], width: vec![wd] };
+        let mut v = Vessel {
+            pts: vec![p],
+            width: vec![wd],
+        };
         let steps = rng.random_range(12..40);
         for _ in 0..steps {
             ang += rng.random_range(-0.22..0.22);
@@ -101,7 +118,13 @@ fn grow_vessels(rng: &mut ChaCha8Rng, w: f32, h: f32, s: f32, count: usize, base
             v.pts.push(p);
             v.width.push(wd);
             if depth < 3 && rng.random_bool(0.07) {
-                stack.push((p, ang + rng.random_range(0.5..1.1) * if rng.random_bool(0.5) { 1.0 } else { -1.0 }, wd * 0.65, depth + 1));
+                stack.push((
+                    p,
+                    ang + rng.random_range(0.5..1.1)
+                        * if rng.random_bool(0.5) { 1.0 } else { -1.0 },
+                    wd * 0.65,
+                    depth + 1,
+                ));
             }
         }
         out.push(v);
@@ -110,13 +133,25 @@ fn grow_vessels(rng: &mut ChaCha8Rng, w: f32, h: f32, s: f32, count: usize, base
 }
 
 impl TissueBase {
-    pub fn generate(domain: Domain, w: usize, h: usize, scale: f32, rng: &mut ChaCha8Rng) -> TissueBase {
+    pub fn generate(
+        domain: Domain,
+        w: usize,
+        h: usize,
+        scale: f32,
+        rng: &mut ChaCha8Rng,
+    ) -> TissueBase {
         let pal = palette(domain);
         let (wf, hf) = (w as f32, h as f32);
         let noise = Noise::new(rng.random());
         let shape = OrganShape {
-            c: [wf * rng.random_range(0.42..0.58), hf * rng.random_range(0.42..0.58)],
-            r: [wf * rng.random_range(0.32..0.58), hf * rng.random_range(0.36..0.62)],
+            c: [
+                wf * rng.random_range(0.42..0.58),
+                hf * rng.random_range(0.42..0.58),
+            ],
+            r: [
+                wf * rng.random_range(0.32..0.58),
+                hf * rng.random_range(0.36..0.62),
+            ],
             harm: [
                 (rng.random_range(0.04..0.12), rng.random_range(0.0..6.3)),
                 (rng.random_range(0.02..0.07), rng.random_range(0.0..6.3)),
@@ -150,7 +185,11 @@ impl TissueBase {
                     let n_mid = noise.fbm(xf / (grain * 4.0) + 31.0, yf / (grain * 4.0), 3);
                     let n_hi = noise.fbm(xf / grain + 71.0, yf / grain, 2);
                     let organ_col = {
-                        let c = mix3(pal.organ_dark, pal.organ_light, smoothstep(0.25, 0.75, n_lo) * 0.8 + n_hi * 0.2);
+                        let c = mix3(
+                            pal.organ_dark,
+                            pal.organ_light,
+                            smoothstep(0.25, 0.75, n_lo) * 0.8 + n_hi * 0.2,
+                        );
                         let patch = smoothstep(0.64, 0.8, n_mid) * if target { 0.45 } else { 0.25 };
                         mix3(c, pal.patch, patch)
                     };
@@ -161,7 +200,11 @@ impl TissueBase {
                     };
                     arow[x] = mix3(sur_col, organ_col, m);
                     irow[x] = m;
-                    let dome = if rho < 1.0 { (1.0 - rho * rho).sqrt() } else { 0.0 };
+                    let dome = if rho < 1.0 {
+                        (1.0 - rho * rho).sqrt()
+                    } else {
+                        0.0
+                    };
                     let bumps = if target {
                         // Papillae: fine, round bumps.
                         (noise.value(xf / (grain * 0.7), yf / (grain * 0.7)) - 0.5) * grain * 0.12
@@ -169,25 +212,65 @@ impl TissueBase {
                         (n_hi - 0.5) * grain * 0.18
                     };
                     let sur_h = (n_mid - 0.5) * 0.05 * wf * (1.0 - m);
-                    hrow[x] = dome * dome_h * m + (n_lo - 0.5) * 0.06 * wf + sur_h - (1.0 - m) * 0.02 * wf;
+                    hrow[x] = dome * dome_h * m + (n_lo - 0.5) * 0.06 * wf + sur_h
+                        - (1.0 - m) * 0.02 * wf;
                     brow[x] = bumps;
                 }
             });
         // Vessels and old blood stains go into the albedo (and flatten the height a little).
-        let vessels = grow_vessels(rng, wf, hf, scale, if target { 14 } else { 8 }, if target { 3.0 } else { 6.0 });
+        let vessels = grow_vessels(
+            rng,
+            wf,
+            hf,
+            scale,
+            if target { 14 } else { 8 },
+            if target { 3.0 } else { 6.0 },
+        );
         for v in &vessels {
             for (i, seg) in v.pts.windows(2).enumerate() {
                 let r = v.width[i];
-                stamp_segment(&mut albedo, &mut height, w, h, seg[0], seg[1], r, pal.vessel, 0.45, 0.15);
+                stamp_segment(
+                    &mut albedo,
+                    &mut height,
+                    w,
+                    h,
+                    seg[0],
+                    seg[1],
+                    r,
+                    pal.vessel,
+                    0.45,
+                    0.15,
+                );
             }
         }
         let stains = rng.random_range(1..4);
         for _ in 0..stains {
-            let c = [rng.random_range(0.1..0.9) * wf, rng.random_range(0.1..0.9) * hf];
+            let c = [
+                rng.random_range(0.1..0.9) * wf,
+                rng.random_range(0.1..0.9) * hf,
+            ];
             let r = rng.random_range(18.0..50.0) * scale;
-            let lobes: Vec<[f32; 2]> = (0..8).map(|_| [c[0] + rng.random_range(-r..r) * 0.5, c[1] + rng.random_range(-r..r) * 0.5]).collect();
+            let lobes: Vec<[f32; 2]> = (0..8)
+                .map(|_| {
+                    [
+                        c[0] + rng.random_range(-r..r) * 0.5,
+                        c[1] + rng.random_range(-r..r) * 0.5,
+                    ]
+                })
+                .collect();
             for l in lobes {
-                stamp_segment(&mut albedo, &mut height, w, h, c, l, r * 0.55, [0.36, 0.03, 0.04], 0.6, 0.0);
+                stamp_segment(
+                    &mut albedo,
+                    &mut height,
+                    w,
+                    h,
+                    c,
+                    l,
+                    r * 0.55,
+                    [0.36, 0.03, 0.04],
+                    0.6,
+                    0.0,
+                );
             }
         }
         // Shade with the coaxial endoscope light: diffuse from the full (bumpy) normal; wet
@@ -216,7 +299,11 @@ impl TissueBase {
                 // Patch cores saturate (specular), their rims fade.
                 let spec = (lobe * spots * spots * wet * 1.2 + lobe * 0.08).min(1.0);
                 let a = albedo[y * w + x];
-                row[x] = [a[0] * diffuse + spec, a[1] * diffuse + spec * 0.97, a[2] * diffuse + spec * 0.95];
+                row[x] = [
+                    a[0] * diffuse + spec,
+                    a[1] * diffuse + spec * 0.97,
+                    a[2] * diffuse + spec * 0.95,
+                ];
             }
         });
         let organ_rows = inside
@@ -227,7 +314,12 @@ impl TissueBase {
                 Some((first as i32, last as i32))
             })
             .collect();
-        TissueBase { w, h, px, organ_rows }
+        TissueBase {
+            w,
+            h,
+            px,
+            organ_rows,
+        }
     }
 
     /// Bilinear sample in base coordinates (clamped at the border).
@@ -246,7 +338,18 @@ impl TissueBase {
 
 /// Paint a soft line into the albedo (vessels, stains) and lower the height under it by `dent` radii.
 #[allow(clippy::too_many_arguments)]
-fn stamp_segment(albedo: &mut [[f32; 3]], height: &mut [f32], w: usize, h: usize, a: [f32; 2], b: [f32; 2], r: f32, col: [f32; 3], alpha: f32, dent: f32) {
+fn stamp_segment(
+    albedo: &mut [[f32; 3]],
+    height: &mut [f32],
+    w: usize,
+    h: usize,
+    a: [f32; 2],
+    b: [f32; 2],
+    r: f32,
+    col: [f32; 3],
+    alpha: f32,
+    dent: f32,
+) {
     let x0 = (a[0].min(b[0]) - r - 2.0).floor().max(0.0) as usize;
     let y0 = (a[1].min(b[1]) - r - 2.0).floor().max(0.0) as usize;
     let x1 = ((a[0].max(b[0]) + r + 2.0).ceil().max(0.0) as usize).min(w);

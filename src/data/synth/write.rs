@@ -46,7 +46,12 @@ fn layout(domain: Domain) -> Layout {
 
 /// Generate `frames` frames for each sequence number in `sequences` under `out`.
 /// Frame names are `frame000`, `frame001`, … (no underscore, SPEC §6.3).
-pub fn write_dataset(cfg: &SynthConfig, out: &Path, sequences: &[u32], frames: usize) -> Result<WriteSummary, DataError> {
+pub fn write_dataset(
+    cfg: &SynthConfig,
+    out: &Path,
+    sequences: &[u32],
+    frames: usize,
+) -> Result<WriteSummary, DataError> {
     let start = Instant::now();
     let lay = layout(cfg.domain);
     let digits = frames.saturating_sub(1).to_string().len().max(3);
@@ -67,7 +72,8 @@ pub fn write_dataset(cfg: &SynthConfig, out: &Path, sequences: &[u32], frames: u
                 let file = format!("{name}.{}", cfg.format.extension());
                 let img_path = img_dir.join(&file);
                 encode(&f.image, cfg.format, &img_path)?;
-                let xml = frame_xml_string(&file, cfg.width, cfg.height, &f.objects, Some(&f.caption));
+                let xml =
+                    frame_xml_string(&file, cfg.width, cfg.height, &f.objects, Some(&f.caption));
                 let xml_path = xml_dir.join(format!("{name}.xml"));
                 std::fs::write(&xml_path, xml).map_err(|e| DataError::io(&xml_path, e))?;
                 Ok(f.objects.iter().filter(|o| !o.is_tissue()).count())
@@ -84,18 +90,26 @@ pub fn write_dataset(cfg: &SynthConfig, out: &Path, sequences: &[u32], frames: u
 }
 
 /// Encode fast: PNG with the fast deflate setting (frames are large and many), or JPEG.
-pub(crate) fn encode(img: &image::RgbImage, format: ImageFormat, path: &Path) -> Result<(), DataError> {
+pub(crate) fn encode(
+    img: &image::RgbImage,
+    format: ImageFormat,
+    path: &Path,
+) -> Result<(), DataError> {
     let file = std::fs::File::create(path).map_err(|e| DataError::io(path, e))?;
     let w = std::io::BufWriter::new(file);
     let (iw, ih) = img.dimensions();
     let res = match format {
-        ImageFormat::Png => PngEncoder::new_with_quality(w, CompressionType::Fast, FilterType::Sub).write_image(
+        ImageFormat::Png => PngEncoder::new_with_quality(w, CompressionType::Fast, FilterType::Sub)
+            .write_image(img.as_raw(), iw, ih, image::ExtendedColorType::Rgb8),
+        ImageFormat::Jpeg { quality } => JpegEncoder::new_with_quality(w, quality).write_image(
             img.as_raw(),
             iw,
             ih,
             image::ExtendedColorType::Rgb8,
         ),
-        ImageFormat::Jpeg { quality } => JpegEncoder::new_with_quality(w, quality).write_image(img.as_raw(), iw, ih, image::ExtendedColorType::Rgb8),
     };
-    res.map_err(|e| DataError::ImageWrite { path: path.into(), why: e.to_string() })
+    res.map_err(|e| DataError::ImageWrite {
+        path: path.into(),
+        why: e.to_string(),
+    })
 }
