@@ -216,6 +216,7 @@ async fn a_client_that_does_not_read_is_disconnected_with_1008() {
 async fn silent_peers_time_out_and_oversized_messages_close_1009() {
     let cfg = ServerConfig {
         ping_interval_ms: 50,
+        hello_timeout_ms: 100,
         limits: surgscene::server::limits::Limits { max_ws_message_bytes: 64 << 10, ..Default::default() },
         ..test_config()
     };
@@ -223,6 +224,12 @@ async fn silent_peers_time_out_and_oversized_messages_close_1009() {
     let (mut big, _) = stream_connect(&srv, json!({"type": "hello"})).await;
     big.send(Message::Binary(vec![0u8; 100 << 10].into())).await.unwrap();
     assert_eq!(close_of(&mut big).await, Some(1009));
+
+    // No hello in time: told so, then closed.
+    let mut mute = connect(&srv.ws_url("/v1/stream")).await.unwrap();
+    let e = next_json(&mut mute).await;
+    assert_eq!((e["type"].as_str(), e["code"].as_str()), (Some("error"), Some("hello_timeout")));
+    assert_eq!(close_of(&mut mute).await, Some(1008));
 
     // A peer that does not even answer pings (it never reads) is dropped after 3 periods.
     let (mut silent, _) = stream_connect(&srv, json!({"type": "hello"})).await;
