@@ -6,7 +6,10 @@ use surgscene::cli::{Cli, Command};
 fn config(args: &[&str]) -> anyhow::Result<surgscene::server::ServerConfig> {
     let cli = Cli::try_parse_from(std::iter::once("surgscene").chain(std::iter::once("serve")).chain(args.iter().copied()))?;
     #[allow(irrefutable_let_patterns)] // more subcommands arrive with the merge
-    let Command::Serve(a) = cli.command else { panic!("not serve") };
+    let Command::Serve(a) = cli.command
+    else {
+        panic!("not serve")
+    };
     a.to_config()
 }
 

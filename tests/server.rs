@@ -129,7 +129,10 @@ async fn a_frame_as_multipart_or_json_gives_the_same_report() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn bad_inputs_get_their_documented_errors_while_a_stream_keeps_working() {
-    let cfg = ServerConfig { limits: surgscene::server::limits::Limits { max_boxes: 8, max_body_bytes: 256 << 10, ..Default::default() }, ..test_config() };
+    let cfg = ServerConfig {
+        limits: surgscene::server::limits::Limits { max_boxes: 8, max_body_bytes: 256 << 10, ..Default::default() },
+        ..test_config()
+    };
     let srv = start_server(Arc::new(TestModel::new(Duration::from_millis(2))), cfg).await;
     let schemas = Schemas::load();
 
@@ -181,18 +184,69 @@ async fn bad_inputs_get_their_documented_errors_while_a_stream_keeps_working() {
         ("GIF", form(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec(), &boxes()), 415, "unsupported_image_format", Some("image")),
         ("missing image", Form::new().text("boxes", boxes().to_string()), 400, "missing_field", Some("image")),
         ("missing boxes", Form::new().part("image", Part::bytes(good.clone()).file_name("f.png")), 400, "missing_field", Some("boxes")),
-        ("malformed boxes JSON", Form::new().part("image", Part::bytes(good.clone())).text("boxes", "[{\"label\": \"kidney\", "), 400, "invalid_json", Some("boxes")),
-        ("NaN in boxes", Form::new().part("image", Part::bytes(good.clone())).text("boxes", "[{\"label\":\"kidney\",\"box\":[NaN,0,9,9]}]"), 400, "invalid_json", Some("boxes")),
+        (
+            "malformed boxes JSON",
+            Form::new().part("image", Part::bytes(good.clone())).text("boxes", "[{\"label\": \"kidney\", "),
+            400,
+            "invalid_json",
+            Some("boxes"),
+        ),
+        (
+            "NaN in boxes",
+            Form::new().part("image", Part::bytes(good.clone())).text("boxes", "[{\"label\":\"kidney\",\"box\":[NaN,0,9,9]}]"),
+            400,
+            "invalid_json",
+            Some("boxes"),
+        ),
         ("bad seq", form(good.clone(), &boxes()).text("seq", "seven"), 400, "invalid_field", Some("seq")),
         ("no boxes", form(good.clone(), &json!([])), 422, "invalid_boxes", Some("boxes")),
-        ("negative box", form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [-3, 0, 9, 9]}]))), 422, "invalid_boxes", Some("boxes[1].box")),
-        ("out of frame", form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [10, 10, 64, 20]}]))), 422, "invalid_boxes", Some("boxes[1].box")),
-        ("inverted box", form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [1, 1, 5, 5]}, {"label": "suction", "box": [30, 9, 20, 19]}]))), 422, "invalid_boxes", Some("boxes[2].box")),
-        ("zero-width box", form(good.clone(), &b(json!([{"label": "kidney", "box": [5, 0, 5, 9]}]))), 422, "invalid_boxes", Some("boxes[0].box")),
-        ("unknown label", form(good.clone(), &b(json!([tissue, {"label": "scalpel", "box": [1, 1, 5, 5]}]))), 422, "invalid_boxes", Some("boxes[1].label")),
+        (
+            "negative box",
+            form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [-3, 0, 9, 9]}]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[1].box"),
+        ),
+        (
+            "out of frame",
+            form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [10, 10, 64, 20]}]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[1].box"),
+        ),
+        (
+            "inverted box",
+            form(
+                good.clone(),
+                &b(json!([tissue, {"label": "suction", "box": [1, 1, 5, 5]}, {"label": "suction", "box": [30, 9, 20, 19]}])),
+            ),
+            422,
+            "invalid_boxes",
+            Some("boxes[2].box"),
+        ),
+        (
+            "zero-width box",
+            form(good.clone(), &b(json!([{"label": "kidney", "box": [5, 0, 5, 9]}]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[0].box"),
+        ),
+        (
+            "unknown label",
+            form(good.clone(), &b(json!([tissue, {"label": "scalpel", "box": [1, 1, 5, 5]}]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[1].label"),
+        ),
         ("too many boxes", form(good.clone(), &Value::Array(vec![tissue.clone(); 9])), 422, "invalid_boxes", Some("boxes")),
         ("no tissue box", form(good.clone(), &b(json!([{"label": "suction", "box": [1, 1, 5, 5]}]))), 422, "invalid_boxes", Some("boxes")),
-        ("tissue after instrument", form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [1, 1, 5, 5]}, tissue]))), 422, "invalid_boxes", Some("boxes[2]")),
+        (
+            "tissue after instrument",
+            form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [1, 1, 5, 5]}, tissue]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[2]"),
+        ),
         ("oversized body", form(vec![0u8; 300 << 10], &boxes()), 413, "payload_too_large", None),
         ("unknown part", form(good.clone(), &boxes()).text("colour", "red"), 400, "unknown_field", Some("colour")),
     ];

@@ -24,7 +24,11 @@ async fn overhead_per_frame_with_an_instant_model() {
     let client = reqwest::Client::new();
     for (name, image, b) in [
         ("64x48 PNG", png(64, 48), boxes()),
-        ("640x512 JPEG", jpeg(640, 512), json!([{"label": "kidney", "box": [0, 0, 639, 511]}, {"label": "suction", "box": [10, 10, 200, 200]}])),
+        (
+            "640x512 JPEG",
+            jpeg(640, 512),
+            json!([{"label": "kidney", "box": [0, 0, 639, 511]}, {"label": "suction", "box": [10, 10, 200, 200]}]),
+        ),
     ] {
         let mut http = Vec::with_capacity(N);
         let mut server_total = Vec::with_capacity(N);

@@ -145,7 +145,8 @@ async fn eight_fast_streams_get_one_answer_per_frame_newest_winning() {
     let total = STREAMS * FRAMES as usize;
     assert_eq!(reports + superseded, total);
     assert!(superseded > 0 && reports >= STREAMS, "reports {reports}, superseded {superseded}");
-    let (frames, batches) = (model.frames.load(std::sync::atomic::Ordering::Relaxed), model.batches.load(std::sync::atomic::Ordering::Relaxed));
+    let (frames, batches) =
+        (model.frames.load(std::sync::atomic::Ordering::Relaxed), model.batches.load(std::sync::atomic::Ordering::Relaxed));
     assert_eq!(frames, reports, "only reported frames reached the model");
     assert!(batches < frames, "frames of different streams were batched ({frames} frames in {batches} batches)");
     let metrics = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
@@ -317,7 +318,8 @@ async fn shutdown_finishes_queued_frames_then_closes_1001() {
     // Frame 0 runs, the HTTP frame and frame 1 wait in the queue.
     send_frame(&mut ws, 0, &boxes(), &img).await;
     tokio::time::sleep(Duration::from_millis(30)).await;
-    let form = reqwest::multipart::Form::new().part("image", reqwest::multipart::Part::bytes(img.clone())).text("boxes", boxes().to_string());
+    let form =
+        reqwest::multipart::Form::new().part("image", reqwest::multipart::Part::bytes(img.clone())).text("boxes", boxes().to_string());
     let url = srv.url("/v1/frames");
     let http = tokio::spawn(async move { reqwest::Client::new().post(url).multipart(form).send().await.unwrap().status().as_u16() });
     tokio::time::sleep(Duration::from_millis(30)).await;

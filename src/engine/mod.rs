@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
-pub use batcher::SubmitError;
 use batcher::JobQueue;
+pub use batcher::SubmitError;
 use model::{FrameInput, FrameModel};
 use stats::EngineStats;
 
@@ -154,7 +154,15 @@ mod tests {
 
     impl FrameModel for Echo {
         fn info(&self) -> ModelInfo {
-            ModelInfo { name: "echo".into(), variant: "frame".into(), node_classes: vec![], interactions: vec![], vocab_size: 0, weights_hash: String::new(), caption_regions: 6 }
+            ModelInfo {
+                name: "echo".into(),
+                variant: "frame".into(),
+                node_classes: vec![],
+                interactions: vec![],
+                vocab_size: 0,
+                weights_hash: String::new(),
+                caption_regions: 6,
+            }
         }
         fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {
             self.calls.fetch_add(1, Ordering::SeqCst);
@@ -166,7 +174,16 @@ mod tests {
                     if f.image.width() == 13 {
                         panic!("unlucky frame");
                     }
-                    Ok(Report { nodes: vec![], edges: vec![], caption: f.image.width().to_string(), timings_ms: Default::default(), notes: vec![], model: None, session: None, seq: None })
+                    Ok(Report {
+                        nodes: vec![],
+                        edges: vec![],
+                        caption: f.image.width().to_string(),
+                        timings_ms: Default::default(),
+                        notes: vec![],
+                        model: None,
+                        session: None,
+                        seq: None,
+                    })
                 })
                 .collect()
         }

@@ -40,9 +40,7 @@ pub async fn post_frame(State(st): State<AppState>, req: Request) -> Result<Json
     let received = Instant::now();
     let content_type = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     let frame = if content_type.starts_with("multipart/form-data") {
-        let multipart = Multipart::from_request(req, &st)
-            .await
-            .map_err(|e| ApiError::bad_request("invalid_multipart", e.body_text()))?;
+        let multipart = Multipart::from_request(req, &st).await.map_err(|e| ApiError::bad_request("invalid_multipart", e.body_text()))?;
         read_multipart(multipart).await?
     } else if content_type.starts_with("application/json") {
         read_json(req, st.cfg.limits.max_body_bytes).await?
@@ -94,17 +92,22 @@ async fn read_multipart(mut mp: Multipart) -> Result<FrameRequest, ApiError> {
             "session" => session = Some(utf8(&data, "session")?.to_string()),
             "seq" => {
                 let text = utf8(&data, "seq")?;
-                seq = Some(text.trim().parse::<i64>().map_err(|e| ApiError::bad_request("invalid_field", format!("seq {text:?}: {e}")).field("seq"))?);
+                seq = Some(
+                    text.trim()
+                        .parse::<i64>()
+                        .map_err(|e| ApiError::bad_request("invalid_field", format!("seq {text:?}: {e}")).field("seq"))?,
+                );
             }
-            other => return Err(ApiError::bad_request("unknown_field", format!("unexpected part {other:?} (expected image, boxes, session, seq)")).field(other)),
+            other => {
+                return Err(ApiError::bad_request(
+                    "unknown_field",
+                    format!("unexpected part {other:?} (expected image, boxes, session, seq)"),
+                )
+                .field(other))
+            }
         }
     }
-    Ok(FrameRequest {
-        image: image.ok_or_else(|| missing("image"))?,
-        boxes: boxes.ok_or_else(|| missing("boxes"))?,
-        session,
-        seq,
-    })
+    Ok(FrameRequest { image: image.ok_or_else(|| missing("image"))?, boxes: boxes.ok_or_else(|| missing("boxes"))?, session, seq })
 }
 
 async fn read_json(req: Request, limit: usize) -> Result<FrameRequest, ApiError> {
@@ -112,7 +115,13 @@ async fn read_json(req: Request, limit: usize) -> Result<FrameRequest, ApiError>
         .await
         .map_err(|e| ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", format!("request body over {limit} bytes: {e}")))?;
     let f: JsonFrame = serde_json::from_slice(&body).map_err(|e| {
-        let field = if e.to_string().contains("missing field `image`") { Some("image") } else if e.to_string().contains("missing field `boxes`") { Some("boxes") } else { None };
+        let field = if e.to_string().contains("missing field `image`") {
+            Some("image")
+        } else if e.to_string().contains("missing field `boxes`") {
+            Some("boxes")
+        } else {
+            None
+        };
         let err = ApiError::bad_request("invalid_json", format!("request body: {e}"));
         match field {
             Some(f) => ApiError { code: "missing_field", ..err }.field(f),

@@ -60,19 +60,29 @@ pub fn check_image<'a>(bytes: &'a [u8], limits: &Limits) -> Result<CheckedImage<
     let format = match reader.format() {
         Some(f @ (image::ImageFormat::Jpeg | image::ImageFormat::Png)) => f,
         Some(other) => {
-            return Err(ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_image_format", format!("{other:?} images are not accepted; send JPEG or PNG")).field("image"))
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_image_format",
+                format!("{other:?} images are not accepted; send JPEG or PNG"),
+            )
+            .field("image"))
         }
         None => {
-            return Err(ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_image_format", "not a JPEG or PNG file").field("image"))
+            return Err(
+                ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_image_format", "not a JPEG or PNG file").field("image")
+            )
         }
     };
-    let (width, height) = reader
-        .into_dimensions()
-        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("unreadable {format:?} header: {e}")).field("image"))?;
+    let (width, height) = reader.into_dimensions().map_err(|e| {
+        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("unreadable {format:?} header: {e}")).field("image")
+    })?;
     if width == 0 || height == 0 {
-        return Err(ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("the image is {width}x{height}")).field("image"));
+        return Err(
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("the image is {width}x{height}")).field("image")
+        );
     }
-    if width > limits.max_image_width || height > limits.max_image_height || u64::from(width) * u64::from(height) > limits.max_image_pixels {
+    if width > limits.max_image_width || height > limits.max_image_height || u64::from(width) * u64::from(height) > limits.max_image_pixels
+    {
         return Err(ApiError::new(
             StatusCode::PAYLOAD_TOO_LARGE,
             "image_too_large",
@@ -86,7 +96,9 @@ pub fn check_image<'a>(bytes: &'a [u8], limits: &Limits) -> Result<CheckedImage<
     if format == image::ImageFormat::Jpeg && !has_jpeg_end_marker(bytes) {
         // The JPEG decoder pads a cut-off scan with grey instead of failing; a frame missing its
         // tail is a transport fault the client should hear about, not a grey half-image.
-        return Err(ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", "truncated JPEG (no end-of-image marker)").field("image"));
+        return Err(
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", "truncated JPEG (no end-of-image marker)").field("image")
+        );
     }
     Ok(CheckedImage { bytes, format, width, height })
 }
@@ -104,9 +116,10 @@ pub fn decode(img: &CheckedImage<'_>, limits: &Limits) -> Result<image::RgbImage
     dec_limits.max_image_height = Some(limits.max_image_height);
     dec_limits.max_alloc = Some(limits.max_image_pixels.saturating_mul(8));
     reader.limits(dec_limits);
-    let decoded = reader
-        .decode()
-        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("cannot decode the {:?} image: {e}", img.format)).field("image"))?;
+    let decoded = reader.decode().map_err(|e| {
+        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("cannot decode the {:?} image: {e}", img.format))
+            .field("image")
+    })?;
     Ok(decoded.into_rgb8())
 }
 

@@ -51,10 +51,14 @@ impl Metrics {
             let _ = writeln!(out, "surgscene_http_requests_total{{route=\"{route}\",status=\"{status}\"}} {n}");
         }
         let st = engine.stats();
-        out.push_str("# HELP surgscene_frames_processed_total Frames the model ran, by result.\n# TYPE surgscene_frames_processed_total counter\n");
+        out.push_str(
+            "# HELP surgscene_frames_processed_total Frames the model ran, by result.\n# TYPE surgscene_frames_processed_total counter\n",
+        );
         let _ = writeln!(out, "surgscene_frames_processed_total{{result=\"ok\"}} {}", st.frames_ok.load(Ordering::Relaxed));
         let _ = writeln!(out, "surgscene_frames_processed_total{{result=\"error\"}} {}", st.frames_failed.load(Ordering::Relaxed));
-        out.push_str("# HELP surgscene_model_panics_total Frames whose processing panicked.\n# TYPE surgscene_model_panics_total counter\n");
+        out.push_str(
+            "# HELP surgscene_model_panics_total Frames whose processing panicked.\n# TYPE surgscene_model_panics_total counter\n",
+        );
         let _ = writeln!(out, "surgscene_model_panics_total {}", st.panics.load(Ordering::Relaxed));
         out.push_str("# HELP surgscene_frames_dropped_total Frames answered without running the model, by reason.\n# TYPE surgscene_frames_dropped_total counter\n");
         for (reason, n) in self.dropped.lock().unwrap_or_else(|p| p.into_inner()).iter() {
@@ -68,7 +72,9 @@ impl Metrics {
         let _ = writeln!(out, "surgscene_slow_consumer_disconnects_total {}", self.slow_consumer_disconnects.load(Ordering::Relaxed));
         out.push_str("# HELP surgscene_batch_size Frames per model call.\n# TYPE surgscene_batch_size histogram\n");
         render_histogram(&mut out, "surgscene_batch_size", "", &st.batch_sizes);
-        out.push_str("# HELP surgscene_stage_ms Latency per stage in milliseconds (`total` = end to end).\n# TYPE surgscene_stage_ms histogram\n");
+        out.push_str(
+            "# HELP surgscene_stage_ms Latency per stage in milliseconds (`total` = end to end).\n# TYPE surgscene_stage_ms histogram\n",
+        );
         for (stage, h) in self.stages.lock().unwrap_or_else(|p| p.into_inner()).iter() {
             render_histogram(&mut out, "surgscene_stage_ms", &format!("stage=\"{stage}\","), h);
         }

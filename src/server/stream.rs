@@ -12,9 +12,9 @@ use std::time::{Duration, Instant};
 use axum::body::Bytes;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
-use axum::Extension;
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use base64::Engine as _;
 use futures::future::BoxFuture;
 use futures::stream::FuturesOrdered;
@@ -24,7 +24,9 @@ use serde::Deserialize;
 use super::error::ApiError;
 use super::messages::{error_text, ClientMessage, ServerMessage};
 use super::pipeline::{self, Answer, Stamp};
-use super::socket::{close_message, ConnPermit, is_too_big, Outbox, SocketGuard, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
+use super::socket::{
+    close_message, is_too_big, ConnPermit, Outbox, SocketGuard, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG,
+};
 use super::watch::WatchEvent;
 use super::AppState;
 use crate::engine::StreamKey;
@@ -234,7 +236,8 @@ impl Connection {
                     return Flow::Continue;
                 }
                 if let Some((old, _)) = self.header.take() {
-                    let e = ApiError::bad_request("missing_image", "a frame header came instead of the image of the previous one").field("image");
+                    let e = ApiError::bad_request("missing_image", "a frame header came instead of the image of the previous one")
+                        .field("image");
                     self.st.metrics.count_dropped("invalid");
                     self.reply_now(error_text(Some(old), &e));
                 }

@@ -10,9 +10,9 @@ use std::sync::{Arc, Mutex};
 use axum::body::Bytes;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Path, Query, State};
-use axum::Extension;
 use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
+use axum::Extension;
 use futures::StreamExt;
 use serde::Deserialize;
 use tokio::sync::broadcast;
@@ -58,10 +58,9 @@ impl SessionHub {
 
     fn subscribe(self: &Arc<Self>, session: &str, frames: bool) -> Subscription {
         let mut map = self.sessions.lock().unwrap_or_else(|p| p.into_inner());
-        let c = map.entry(session.to_string()).or_insert_with(|| Channel {
-            tx: broadcast::channel(WATCH_LANE).0,
-            frame_watchers: Arc::new(AtomicUsize::new(0)),
-        });
+        let c = map
+            .entry(session.to_string())
+            .or_insert_with(|| Channel { tx: broadcast::channel(WATCH_LANE).0, frame_watchers: Arc::new(AtomicUsize::new(0)) });
         if frames {
             c.frame_watchers.fetch_add(1, Ordering::Relaxed);
         }
@@ -115,7 +114,8 @@ pub async fn watch_ws(
     }
     let frames = matches!(q.frames.as_deref(), Some("1" | "true" | "yes"));
     let Some(guard) = SocketGuard::acquire(&st, permit.as_ref().map(|p| &p.0)) else {
-        return ApiError::new(axum::http::StatusCode::SERVICE_UNAVAILABLE, "too_many_connections", "connection limit reached").into_response();
+        return ApiError::new(axum::http::StatusCode::SERVICE_UNAVAILABLE, "too_many_connections", "connection limit reached")
+            .into_response();
     };
     let max = st.cfg.limits.max_ws_message_bytes;
     ws.max_message_size(max).max_frame_size(max).on_upgrade(move |socket| run_watch(st, socket, session, frames, guard))

@@ -49,7 +49,12 @@ impl TestModel {
         let classes: Vec<String> = labels::NODE_CLASSES.iter().map(|s| s.to_string()).collect();
         let valid = validate_boxes(&f.boxes, w, h, &classes, self.max_boxes)?;
         let mean: u64 = f.image.pixels().map(|p| p.0.iter().map(|&c| c as u64).sum::<u64>()).sum::<u64>() / (w as u64 * h as u64);
-        let nodes: Vec<Node> = f.boxes.iter().enumerate().map(|(index, b)| Node { index, label: labels::NODE_CLASSES[valid[index].class].to_string(), bbox: b.bbox }).collect();
+        let nodes: Vec<Node> = f
+            .boxes
+            .iter()
+            .enumerate()
+            .map(|(index, b)| Node { index, label: labels::NODE_CLASSES[valid[index].class].to_string(), bbox: b.bbox })
+            .collect();
         let mut edges = Vec::new();
         let mut words = Vec::new();
         for (i, vi) in valid.iter().enumerate().filter(|(_, v)| v.class != labels::TISSUE) {
@@ -238,7 +243,8 @@ impl Schemas {
         let mut resources = Vec::new();
         for entry in std::fs::read_dir(dir).unwrap() {
             let path = entry.unwrap().path();
-            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let id = v["$id"].as_str().unwrap_or_else(|| panic!("{} has no $id", path.display())).to_string();
             resources.push((id, v));
         }
@@ -247,7 +253,8 @@ impl Schemas {
 
     /// Panics with every violation when `instance` does not match schema `name` (file stem).
     pub fn check(&self, name: &str, instance: &serde_json::Value) {
-        let (_, schema) = self.resources.iter().find(|(id, _)| id.ends_with(&format!("/{name}.json"))).unwrap_or_else(|| panic!("no schema {name}"));
+        let (_, schema) =
+            self.resources.iter().find(|(id, _)| id.ends_with(&format!("/{name}.json"))).unwrap_or_else(|| panic!("no schema {name}"));
         let mut opts = jsonschema::options();
         for (id, v) in &self.resources {
             opts = opts.with_resource(id.clone(), jsonschema::Resource::from_contents(v.clone()).unwrap());
