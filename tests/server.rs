@@ -29,7 +29,7 @@ async fn post_form(client: &reqwest::Client, srv: &TestServer, form: Form) -> (u
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn routes_match_openapi_and_every_route_answers() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let srv = start_server(model(), test_config()).await;
     let api: Value = reqwest::get(srv.url("/openapi.json")).await.unwrap().json().await.unwrap();
     let documented: BTreeSet<(String, String)> = api["paths"]
         .as_object()
@@ -63,7 +63,9 @@ async fn routes_match_openapi_and_every_route_answers() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_model_and_metrics() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let m = model();
+    let info = m.info();
+    let srv = start_server(m, test_config()).await;
     let schemas = Schemas::load();
     let client = reqwest::Client::new();
     for path in ["/healthz", "/readyz"] {
@@ -73,7 +75,8 @@ async fn health_model_and_metrics() {
     }
     let model: Value = client.get(srv.url("/v1/model")).send().await.unwrap().json().await.unwrap();
     schemas.check("model", &model);
-    assert_eq!(model["model"]["name"], "test-model");
+    assert_eq!(model["model"]["name"], info.name.as_str());
+    assert_eq!(model["model"]["weights_hash"], info.weights_hash.as_str());
     assert_eq!(model["limits"]["max_boxes"], 32);
 
     let (status, _) = post_form(&client, &srv, form(png(64, 48), &boxes())).await;
@@ -87,7 +90,7 @@ async fn health_model_and_metrics() {
         "surgscene_batch_size_count 1",
         "surgscene_stage_ms_count{stage=\"total\"} 1",
         "surgscene_stage_ms_count{stage=\"queue\"} 1",
-        "surgscene_stage_ms_count{stage=\"model\"} 1",
+        "surgscene_stage_ms_count{stage=\"decode\"} 1",
     ] {
         assert!(metrics.contains(needle), "metrics lack {needle:?}:\n{metrics}");
     }
@@ -95,7 +98,9 @@ async fn health_model_and_metrics() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_frame_as_multipart_or_json_gives_the_same_report() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let m = model();
+    let info = m.info();
+    let srv = start_server(m, test_config()).await;
     let schemas = Schemas::load();
     let client = reqwest::Client::new();
     let image = png(64, 48);
@@ -108,7 +113,7 @@ async fn a_frame_as_multipart_or_json_gives_the_same_report() {
     assert_eq!((a["session"].as_str(), a["seq"].as_i64()), (Some("or-3"), Some(17)));
     assert_eq!(a["nodes"].as_array().unwrap().len(), 3);
     assert_eq!(a["edges"].as_array().unwrap().len(), 2, "one edge per instrument→tissue pair");
-    assert_eq!(a["model"]["weights_hash"], "0123456789abcdef");
+    assert_eq!(a["model"]["weights_hash"], info.weights_hash.as_str());
     let t = &a["timings_ms"];
     assert!(t["total"].as_f64().unwrap() >= t["queue"].as_f64().unwrap());
 
@@ -133,7 +138,7 @@ async fn bad_inputs_get_their_documented_errors_while_a_stream_keeps_working() {
         limits: surgscene::server::limits::Limits { max_boxes: 8, max_body_bytes: 256 << 10, ..Default::default() },
         ..test_config()
     };
-    let srv = start_server(Arc::new(TestModel::new(Duration::from_millis(2))), cfg).await;
+    let srv = start_server(model(), cfg).await;
     let schemas = Schemas::load();
 
     // A healthy stream, one frame at a time, for the whole test.
@@ -357,7 +362,7 @@ async fn a_request_over_the_deadline_gets_408() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn api_keys_guard_http_and_websockets() {
     let cfg = ServerConfig { api_keys: vec!["sekret".into()], ..test_config() };
-    let srv = start_server(Arc::new(TestModel::instant()), cfg).await;
+    let srv = start_server(model(), cfg).await;
     let client = reqwest::Client::new();
     assert_eq!(client.get(srv.url("/healthz")).send().await.unwrap().status(), 200, "probes stay open");
     assert_eq!(client.get(srv.url("/v1/model")).send().await.unwrap().status(), 401);
@@ -408,10 +413,10 @@ async fn close_code(ws: &mut Ws) -> Option<u16> {
 #[tokio::test]
 async fn an_open_server_on_a_public_address_needs_explicit_consent() {
     let cfg = ServerConfig { addr: "0.0.0.0:0".parse().unwrap(), ..test_config() };
-    let err = surgscene::server::Server::bind(Arc::new(TestModel::instant()), cfg.clone()).await.err().expect("refused");
+    let err = surgscene::server::Server::bind(model(), cfg.clone()).await.err().expect("refused");
     assert!(err.to_string().contains("--insecure-no-auth"), "{err}");
-    let ok = surgscene::server::Server::bind(Arc::new(TestModel::instant()), ServerConfig { insecure_no_auth: true, ..cfg.clone() }).await;
+    let ok = surgscene::server::Server::bind(model(), ServerConfig { insecure_no_auth: true, ..cfg.clone() }).await;
     assert!(ok.is_ok());
-    let keyed = surgscene::server::Server::bind(Arc::new(TestModel::instant()), ServerConfig { api_keys: vec!["k".into()], ..cfg }).await;
+    let keyed = surgscene::server::Server::bind(model(), ServerConfig { api_keys: vec!["k".into()], ..cfg }).await;
     assert!(keyed.is_ok());
 }

@@ -19,7 +19,7 @@ fn text(v: Value) -> Message {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stream_answers_each_frame_in_order_and_survives_bad_frames() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let srv = start_server(model(), test_config()).await;
     let schemas = Schemas::load();
     let (mut ws, ready) = stream_connect(&srv, json!({"type": "hello", "session": "s"})).await;
     schemas.check("ws_ready", &ready);
@@ -40,7 +40,7 @@ async fn a_stream_answers_each_frame_in_order_and_survives_bad_frames() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn per_frame_faults_are_answered_and_the_connection_stays_up() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let srv = start_server(model(), test_config()).await;
     let schemas = Schemas::load();
 
     // Frames before hello are refused, with their seq.
@@ -221,7 +221,7 @@ async fn silent_peers_time_out_and_oversized_messages_close_1009() {
         limits: surgscene::server::limits::Limits { max_ws_message_bytes: 64 << 10, ..Default::default() },
         ..test_config()
     };
-    let srv = start_server(Arc::new(TestModel::instant()), cfg).await;
+    let srv = start_server(model(), cfg).await;
     let (mut big, _) = stream_connect(&srv, json!({"type": "hello"})).await;
     big.send(Message::Binary(vec![0u8; 100 << 10].into())).await.unwrap();
     assert_eq!(close_of(&mut big).await, Some(1009));
@@ -264,7 +264,7 @@ async fn close_of(ws: &mut Ws) -> Option<u16> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn watchers_see_a_sessions_reports_and_previews() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let srv = start_server(model(), test_config()).await;
     let schemas = Schemas::load();
     let mut watcher = connect(&srv.ws_url("/v1/sessions/or-1/watch?frames=1")).await.unwrap();
     let mut plain = connect(&srv.ws_url("/v1/sessions/or-1/watch")).await.unwrap();
@@ -341,7 +341,7 @@ async fn shutdown_finishes_queued_frames_then_closes_1001() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_connection_limit_refuses_with_503_and_frees_on_close() {
     let cfg = ServerConfig { max_connections: 2, ..test_config() };
-    let srv = start_server(Arc::new(TestModel::instant()), cfg).await;
+    let srv = start_server(model(), cfg).await;
     let (mut a, _) = stream_connect(&srv, json!({"type": "hello"})).await;
     let _b = connect(&srv.ws_url("/v1/sessions/z/watch")).await.unwrap();
     match connect(&srv.ws_url("/v1/stream")).await {

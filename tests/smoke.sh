@@ -29,12 +29,14 @@ URL=$(sed -n 's/.*serving on \(http:[^ ]*\).*/\1/p' "$WORK/out.log")
 echo "server at $URL"
 
 fail() { echo "FAIL: $*"; exit 1; }
+# GET a route into a file (not a pipe: `grep -q` would close it early and fail curl).
+get_has() { curl -fsS "$URL$1" -o got.txt && grep -q "$2" got.txt || fail "GET $1 lacks $2"; }
 cd "$WORK"
 
-curl -fsS "$URL/healthz" | grep -q '"ok"' || fail healthz
-curl -fsS "$URL/readyz" | grep -q '"ready"' || fail readyz
-curl -fsS "$URL/v1/model" | grep -q '"node_classes"' || fail /v1/model
-curl -fsS "$URL/openapi.json" | grep -q '"openapi"' || fail /openapi.json
+get_has /healthz '"ok"'
+get_has /readyz '"ready"'
+get_has /v1/model '"node_classes"'
+get_has /openapi.json '"openapi"'
 
 # The README examples, as written.
 curl -fsS -F image=@frame.png -F boxes=@boxes.json "$URL/v1/frames" > multipart.json || fail "multipart frame"
@@ -49,7 +51,7 @@ code=$(curl -sS -o bad.json -w '%{http_code}' -F image=@frame.png \
      -F 'boxes=[{"label":"kidney","box":[0,0,99,47]}]' "$URL/v1/frames")
 [ "$code" = 422 ] && grep -q '"field":"boxes\[0\].box"' bad.json || fail "out-of-frame box: $code $(cat bad.json)"
 
-curl -fsS "$URL/metrics" | grep -q 'surgscene_frames_processed_total{result="ok"} 2' || fail metrics
+get_has /metrics 'surgscene_frames_processed_total{result="ok"} 2'
 
 kill -TERM "$PID"
 wait "$PID" || fail "server exited with $? after SIGTERM"

@@ -101,6 +101,13 @@ impl FrameModel for TestModel {
     }
 }
 
+/// The model the protocol tests run against (those that need no special behaviour). Today the
+/// stand-in; switching the suites to the real model is this one line, e.g.
+/// `Arc::new(MtlModel::load(&tiny_weights_dir(), &Device::Cpu).unwrap())`.
+pub fn model() -> Arc<dyn FrameModel> {
+    Arc::new(TestModel::instant())
+}
+
 /// A server running in this process.
 pub struct TestServer {
     pub addr: SocketAddr,
