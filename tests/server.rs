@@ -29,7 +29,7 @@ async fn post_form(client: &reqwest::Client, srv: &TestServer, form: Form) -> (u
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn routes_match_openapi_and_every_route_answers() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let srv = start_server(model(), test_config()).await;
     let api: Value = reqwest::get(srv.url("/openapi.json")).await.unwrap().json().await.unwrap();
     let documented: BTreeSet<(String, String)> = api["paths"]
         .as_object()
@@ -63,7 +63,9 @@ async fn routes_match_openapi_and_every_route_answers() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_model_and_metrics() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let m = model();
+    let info = m.info();
+    let srv = start_server(m, test_config()).await;
     let schemas = Schemas::load();
     let client = reqwest::Client::new();
     for path in ["/healthz", "/readyz"] {
@@ -73,7 +75,8 @@ async fn health_model_and_metrics() {
     }
     let model: Value = client.get(srv.url("/v1/model")).send().await.unwrap().json().await.unwrap();
     schemas.check("model", &model);
-    assert_eq!(model["model"]["name"], "test-model");
+    assert_eq!(model["model"]["name"], info.name.as_str());
+    assert_eq!(model["model"]["weights_hash"], info.weights_hash.as_str());
     assert_eq!(model["limits"]["max_boxes"], 32);
 
     let (status, _) = post_form(&client, &srv, form(png(64, 48), &boxes())).await;
@@ -87,7 +90,7 @@ async fn health_model_and_metrics() {
         "surgscene_batch_size_count 1",
         "surgscene_stage_ms_count{stage=\"total\"} 1",
         "surgscene_stage_ms_count{stage=\"queue\"} 1",
-        "surgscene_stage_ms_count{stage=\"model\"} 1",
+        "surgscene_stage_ms_count{stage=\"decode\"} 1",
     ] {
         assert!(metrics.contains(needle), "metrics lack {needle:?}:\n{metrics}");
     }
@@ -95,7 +98,9 @@ async fn health_model_and_metrics() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_frame_as_multipart_or_json_gives_the_same_report() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let m = model();
+    let info = m.info();
+    let srv = start_server(m, test_config()).await;
     let schemas = Schemas::load();
     let client = reqwest::Client::new();
     let image = png(64, 48);
@@ -108,7 +113,7 @@ async fn a_frame_as_multipart_or_json_gives_the_same_report() {
     assert_eq!((a["session"].as_str(), a["seq"].as_i64()), (Some("or-3"), Some(17)));
     assert_eq!(a["nodes"].as_array().unwrap().len(), 3);
     assert_eq!(a["edges"].as_array().unwrap().len(), 2, "one edge per instrument→tissue pair");
-    assert_eq!(a["model"]["weights_hash"], "0123456789abcdef");
+    assert_eq!(a["model"]["weights_hash"], info.weights_hash.as_str());
     let t = &a["timings_ms"];
     assert!(t["total"].as_f64().unwrap() >= t["queue"].as_f64().unwrap());
 
@@ -129,8 +134,11 @@ async fn a_frame_as_multipart_or_json_gives_the_same_report() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn bad_inputs_get_their_documented_errors_while_a_stream_keeps_working() {
-    let cfg = ServerConfig { limits: surgscene::server::limits::Limits { max_boxes: 8, max_body_bytes: 256 << 10, ..Default::default() }, ..test_config() };
-    let srv = start_server(Arc::new(TestModel::new(Duration::from_millis(2))), cfg).await;
+    let cfg = ServerConfig {
+        limits: surgscene::server::limits::Limits { max_boxes: 8, max_body_bytes: 256 << 10, ..Default::default() },
+        ..test_config()
+    };
+    let srv = start_server(model(), cfg).await;
     let schemas = Schemas::load();
 
     // A healthy stream, one frame at a time, for the whole test.
@@ -181,18 +189,69 @@ async fn bad_inputs_get_their_documented_errors_while_a_stream_keeps_working() {
         ("GIF", form(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec(), &boxes()), 415, "unsupported_image_format", Some("image")),
         ("missing image", Form::new().text("boxes", boxes().to_string()), 400, "missing_field", Some("image")),
         ("missing boxes", Form::new().part("image", Part::bytes(good.clone()).file_name("f.png")), 400, "missing_field", Some("boxes")),
-        ("malformed boxes JSON", Form::new().part("image", Part::bytes(good.clone())).text("boxes", "[{\"label\": \"kidney\", "), 400, "invalid_json", Some("boxes")),
-        ("NaN in boxes", Form::new().part("image", Part::bytes(good.clone())).text("boxes", "[{\"label\":\"kidney\",\"box\":[NaN,0,9,9]}]"), 400, "invalid_json", Some("boxes")),
+        (
+            "malformed boxes JSON",
+            Form::new().part("image", Part::bytes(good.clone())).text("boxes", "[{\"label\": \"kidney\", "),
+            400,
+            "invalid_json",
+            Some("boxes"),
+        ),
+        (
+            "NaN in boxes",
+            Form::new().part("image", Part::bytes(good.clone())).text("boxes", "[{\"label\":\"kidney\",\"box\":[NaN,0,9,9]}]"),
+            400,
+            "invalid_json",
+            Some("boxes"),
+        ),
         ("bad seq", form(good.clone(), &boxes()).text("seq", "seven"), 400, "invalid_field", Some("seq")),
         ("no boxes", form(good.clone(), &json!([])), 422, "invalid_boxes", Some("boxes")),
-        ("negative box", form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [-3, 0, 9, 9]}]))), 422, "invalid_boxes", Some("boxes[1].box")),
-        ("out of frame", form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [10, 10, 64, 20]}]))), 422, "invalid_boxes", Some("boxes[1].box")),
-        ("inverted box", form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [1, 1, 5, 5]}, {"label": "suction", "box": [30, 9, 20, 19]}]))), 422, "invalid_boxes", Some("boxes[2].box")),
-        ("zero-width box", form(good.clone(), &b(json!([{"label": "kidney", "box": [5, 0, 5, 9]}]))), 422, "invalid_boxes", Some("boxes[0].box")),
-        ("unknown label", form(good.clone(), &b(json!([tissue, {"label": "scalpel", "box": [1, 1, 5, 5]}]))), 422, "invalid_boxes", Some("boxes[1].label")),
+        (
+            "negative box",
+            form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [-3, 0, 9, 9]}]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[1].box"),
+        ),
+        (
+            "out of frame",
+            form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [10, 10, 64, 20]}]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[1].box"),
+        ),
+        (
+            "inverted box",
+            form(
+                good.clone(),
+                &b(json!([tissue, {"label": "suction", "box": [1, 1, 5, 5]}, {"label": "suction", "box": [30, 9, 20, 19]}])),
+            ),
+            422,
+            "invalid_boxes",
+            Some("boxes[2].box"),
+        ),
+        (
+            "zero-width box",
+            form(good.clone(), &b(json!([{"label": "kidney", "box": [5, 0, 5, 9]}]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[0].box"),
+        ),
+        (
+            "unknown label",
+            form(good.clone(), &b(json!([tissue, {"label": "scalpel", "box": [1, 1, 5, 5]}]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[1].label"),
+        ),
         ("too many boxes", form(good.clone(), &Value::Array(vec![tissue.clone(); 9])), 422, "invalid_boxes", Some("boxes")),
         ("no tissue box", form(good.clone(), &b(json!([{"label": "suction", "box": [1, 1, 5, 5]}]))), 422, "invalid_boxes", Some("boxes")),
-        ("tissue after instrument", form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [1, 1, 5, 5]}, tissue]))), 422, "invalid_boxes", Some("boxes[2]")),
+        (
+            "tissue after instrument",
+            form(good.clone(), &b(json!([tissue, {"label": "suction", "box": [1, 1, 5, 5]}, tissue]))),
+            422,
+            "invalid_boxes",
+            Some("boxes[2]"),
+        ),
         ("oversized body", form(vec![0u8; 300 << 10], &boxes()), 413, "payload_too_large", None),
         ("unknown part", form(good.clone(), &boxes()).text("colour", "red"), 400, "unknown_field", Some("colour")),
     ];
@@ -303,7 +362,7 @@ async fn a_request_over_the_deadline_gets_408() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn api_keys_guard_http_and_websockets() {
     let cfg = ServerConfig { api_keys: vec!["sekret".into()], ..test_config() };
-    let srv = start_server(Arc::new(TestModel::instant()), cfg).await;
+    let srv = start_server(model(), cfg).await;
     let client = reqwest::Client::new();
     assert_eq!(client.get(srv.url("/healthz")).send().await.unwrap().status(), 200, "probes stay open");
     assert_eq!(client.get(srv.url("/v1/model")).send().await.unwrap().status(), 401);
@@ -354,10 +413,10 @@ async fn close_code(ws: &mut Ws) -> Option<u16> {
 #[tokio::test]
 async fn an_open_server_on_a_public_address_needs_explicit_consent() {
     let cfg = ServerConfig { addr: "0.0.0.0:0".parse().unwrap(), ..test_config() };
-    let err = surgscene::server::Server::bind(Arc::new(TestModel::instant()), cfg.clone()).await.err().expect("refused");
+    let err = surgscene::server::Server::bind(model(), cfg.clone()).await.err().expect("refused");
     assert!(err.to_string().contains("--insecure-no-auth"), "{err}");
-    let ok = surgscene::server::Server::bind(Arc::new(TestModel::instant()), ServerConfig { insecure_no_auth: true, ..cfg.clone() }).await;
+    let ok = surgscene::server::Server::bind(model(), ServerConfig { insecure_no_auth: true, ..cfg.clone() }).await;
     assert!(ok.is_ok());
-    let keyed = surgscene::server::Server::bind(Arc::new(TestModel::instant()), ServerConfig { api_keys: vec!["k".into()], ..cfg }).await;
+    let keyed = surgscene::server::Server::bind(model(), ServerConfig { api_keys: vec!["k".into()], ..cfg }).await;
     assert!(keyed.is_ok());
 }

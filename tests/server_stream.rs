@@ -19,7 +19,7 @@ fn text(v: Value) -> Message {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stream_answers_each_frame_in_order_and_survives_bad_frames() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let srv = start_server(model(), test_config()).await;
     let schemas = Schemas::load();
     let (mut ws, ready) = stream_connect(&srv, json!({"type": "hello", "session": "s"})).await;
     schemas.check("ws_ready", &ready);
@@ -40,7 +40,7 @@ async fn a_stream_answers_each_frame_in_order_and_survives_bad_frames() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn per_frame_faults_are_answered_and_the_connection_stays_up() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let srv = start_server(model(), test_config()).await;
     let schemas = Schemas::load();
 
     // Frames before hello are refused, with their seq.
@@ -145,7 +145,8 @@ async fn eight_fast_streams_get_one_answer_per_frame_newest_winning() {
     let total = STREAMS * FRAMES as usize;
     assert_eq!(reports + superseded, total);
     assert!(superseded > 0 && reports >= STREAMS, "reports {reports}, superseded {superseded}");
-    let (frames, batches) = (model.frames.load(std::sync::atomic::Ordering::Relaxed), model.batches.load(std::sync::atomic::Ordering::Relaxed));
+    let (frames, batches) =
+        (model.frames.load(std::sync::atomic::Ordering::Relaxed), model.batches.load(std::sync::atomic::Ordering::Relaxed));
     assert_eq!(frames, reports, "only reported frames reached the model");
     assert!(batches < frames, "frames of different streams were batched ({frames} frames in {batches} batches)");
     let metrics = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
@@ -216,13 +217,20 @@ async fn a_client_that_does_not_read_is_disconnected_with_1008() {
 async fn silent_peers_time_out_and_oversized_messages_close_1009() {
     let cfg = ServerConfig {
         ping_interval_ms: 50,
+        hello_timeout_ms: 100,
         limits: surgscene::server::limits::Limits { max_ws_message_bytes: 64 << 10, ..Default::default() },
         ..test_config()
     };
-    let srv = start_server(Arc::new(TestModel::instant()), cfg).await;
+    let srv = start_server(model(), cfg).await;
     let (mut big, _) = stream_connect(&srv, json!({"type": "hello"})).await;
     big.send(Message::Binary(vec![0u8; 100 << 10].into())).await.unwrap();
     assert_eq!(close_of(&mut big).await, Some(1009));
+
+    // No hello in time: told so, then closed.
+    let mut mute = connect(&srv.ws_url("/v1/stream")).await.unwrap();
+    let e = next_json(&mut mute).await;
+    assert_eq!((e["type"].as_str(), e["code"].as_str()), (Some("error"), Some("hello_timeout")));
+    assert_eq!(close_of(&mut mute).await, Some(1008));
 
     // A peer that does not even answer pings (it never reads) is dropped after 3 periods.
     let (mut silent, _) = stream_connect(&srv, json!({"type": "hello"})).await;
@@ -256,7 +264,7 @@ async fn close_of(ws: &mut Ws) -> Option<u16> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn watchers_see_a_sessions_reports_and_previews() {
-    let srv = start_server(Arc::new(TestModel::instant()), test_config()).await;
+    let srv = start_server(model(), test_config()).await;
     let schemas = Schemas::load();
     let mut watcher = connect(&srv.ws_url("/v1/sessions/or-1/watch?frames=1")).await.unwrap();
     let mut plain = connect(&srv.ws_url("/v1/sessions/or-1/watch")).await.unwrap();
@@ -310,7 +318,8 @@ async fn shutdown_finishes_queued_frames_then_closes_1001() {
     // Frame 0 runs, the HTTP frame and frame 1 wait in the queue.
     send_frame(&mut ws, 0, &boxes(), &img).await;
     tokio::time::sleep(Duration::from_millis(30)).await;
-    let form = reqwest::multipart::Form::new().part("image", reqwest::multipart::Part::bytes(img.clone())).text("boxes", boxes().to_string());
+    let form =
+        reqwest::multipart::Form::new().part("image", reqwest::multipart::Part::bytes(img.clone())).text("boxes", boxes().to_string());
     let url = srv.url("/v1/frames");
     let http = tokio::spawn(async move { reqwest::Client::new().post(url).multipart(form).send().await.unwrap().status().as_u16() });
     tokio::time::sleep(Duration::from_millis(30)).await;
@@ -332,7 +341,7 @@ async fn shutdown_finishes_queued_frames_then_closes_1001() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_connection_limit_refuses_with_503_and_frees_on_close() {
     let cfg = ServerConfig { max_connections: 2, ..test_config() };
-    let srv = start_server(Arc::new(TestModel::instant()), cfg).await;
+    let srv = start_server(model(), cfg).await;
     let (mut a, _) = stream_connect(&srv, json!({"type": "hello"})).await;
     let _b = connect(&srv.ws_url("/v1/sessions/z/watch")).await.unwrap();
     match connect(&srv.ws_url("/v1/stream")).await {
