@@ -137,3 +137,45 @@ fn cbs_kernels_match_reference_tables() {
     let diff: f32 = (built - stored).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
     assert!(diff < 1e-6, "stored kernel differs from the formula by {diff}");
 }
+
+/// Timing of one beam search (1 frame, beam 5, 20 steps) at the tiny sizes and at the paper's
+/// sizes with random weights. Not a check; run with
+/// `cargo test --release --test caption -- --ignored --nocapture beam_search_timing`.
+#[test]
+#[ignore]
+fn beam_search_timing() {
+    use candle_nn::VarMap;
+    use std::time::Instant;
+    fn time_it(label: &str, model: &CaptionModel, feats: &Tensor) {
+        let (enc, mask) = model.encode(feats, &[6], false).unwrap();
+        model.beam_search(&enc, &mask, 5, 20, 2, 3).unwrap();
+        let mut enc_ms = Vec::new();
+        let mut beam_ms = Vec::new();
+        for _ in 0..10 {
+            let t = Instant::now();
+            let (enc, mask) = model.encode(feats, &[6], false).unwrap();
+            enc_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            model.beam_search(&enc, &mask, 5, 20, 2, 3).unwrap();
+            beam_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        enc_ms.sort_by(f64::total_cmp);
+        beam_ms.sort_by(f64::total_cmp);
+        eprintln!("{label}: encoder median {:.2} ms, beam search median {:.2} ms (min {:.2})", enc_ms[5], beam_ms[5], beam_ms[0]);
+    }
+    let f = load();
+    time_it("tiny (d_model 64)", &f.model, &f.golden["a_caption_input"]);
+    let paper = ModelConfig::paper(surgscene::model::config::Variant::Crop, f.cfg.vocab.clone());
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let model = CaptionModel::new(&paper.caption, 512, 41, vb).unwrap();
+    // Detached copies: inference without gradient tracking, as a loaded model runs.
+    let frozen: HashMap<String, Tensor> =
+        varmap.data().lock().unwrap().iter().map(|(k, v)| (format!("caption.{k}"), v.as_tensor().detach())).collect();
+    let model_frozen = CaptionModel::new(&paper.caption, 512, 41, VarBuilder::from_tensors(frozen, DType::F32, &Device::Cpu).pp("caption")).unwrap();
+    let feats = Tensor::rand(0f32, 1.0, (1, 6, 512), &Device::Cpu).unwrap();
+    if std::env::var_os("SKIP_VARMAP").is_none() {
+        time_it("paper sizes (d_model 512, V 41), VarMap", &model, &feats);
+    }
+    time_it("paper sizes (d_model 512, V 41), loaded", &model_frozen, &feats);
+}

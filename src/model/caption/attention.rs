@@ -6,7 +6,7 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::layers::{dropout, linear, softmax_last, BiasInit, LayerNorm};
+use super::layers::{Linear, dropout, linear, softmax_last, BiasInit, LayerNorm};
 
 /// Turns a u8 mask (1 = masked key) into an additive f32 bias (−∞ / 0) of the same shape.
 pub fn mask_to_bias(mask: &Tensor) -> Result<Tensor> {
@@ -19,10 +19,10 @@ pub fn mask_to_bias(mask: &Tensor) -> Result<Tensor> {
 /// slots and no dropout on the attention weights).
 #[derive(Debug, Clone)]
 pub struct ScaledDotProductAttention {
-    fc_q: candle_nn::Linear,
-    fc_k: candle_nn::Linear,
-    fc_v: candle_nn::Linear,
-    fc_o: candle_nn::Linear,
+    fc_q: Linear,
+    fc_k: Linear,
+    fc_v: Linear,
+    fc_o: Linear,
     heads: usize,
     d_k: usize,
 }

@@ -9,7 +9,7 @@ use candle_core::{bail, DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::attention::{mask_to_bias, MultiHeadAttention};
-use super::layers::{linear, xavier, BiasInit, PositionWiseFeedForward};
+use super::layers::{Linear, linear, xavier, BiasInit, PositionWiseFeedForward};
 use crate::model::config::CaptionConfig;
 
 /// Vocabulary index of `<pad>` (SPEC §4.1; the decoder's `padding_idx`).
@@ -21,7 +21,7 @@ struct DecoderLayer {
     enc_att: MultiHeadAttention,
     pwff: PositionWiseFeedForward,
     /// One gate per encoder level (`fc_alpha1`, `fc_alpha2`, …), `[d_model, 2·d_model]`.
-    fc_alpha: Vec<candle_nn::Linear>,
+    fc_alpha: Vec<Linear>,
 }
 
 impl DecoderLayer {
@@ -120,7 +120,7 @@ pub struct MeshedDecoder {
     /// Frozen `[max_len + 1, d_model]` table, loaded as stored (xavier-overwritten, SPEC §9.25).
     pos_emb: Tensor,
     layers: Vec<DecoderLayer>,
-    fc: candle_nn::Linear,
+    fc: Linear,
     max_len: usize,
     d_model: usize,
     levels: usize,

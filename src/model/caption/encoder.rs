@@ -6,7 +6,7 @@ use candle_core::{bail, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::attention::{mask_to_bias, MultiHeadAttention};
-use super::layers::{dropout, linear, BiasInit, LayerNorm, PositionWiseFeedForward};
+use super::layers::{Linear, dropout, linear, BiasInit, LayerNorm, PositionWiseFeedForward};
 use crate::model::cbs;
 use crate::model::config::{CaptionConfig, EncoderMask};
 
@@ -38,7 +38,7 @@ impl EncoderLayer {
 
 #[derive(Debug, Clone)]
 pub struct CaptionEncoder {
-    fc: candle_nn::Linear,
+    fc: Linear,
     /// Applied after the kernel and again after ReLU/dropout (the authors reuse one module).
     layer_norm: LayerNorm,
     /// Depthwise `[regions, 1, k]` kernel along the feature axis; `None` = plain variant.

@@ -26,8 +26,60 @@ pub enum BiasInit {
     TorchDefault,
 }
 
-/// `y = x Wᵀ + b` with weight `[out, in]` at `weight` and bias `[out]` at `bias`.
-pub fn linear(vb: &VarBuilder, d_in: usize, d_out: usize, bias: Option<BiasInit>) -> Result<candle_nn::Linear> {
+/// `y = x Wᵀ + b` (PyTorch `nn.Linear`), weight `[out, in]` at `weight`, bias `[out]` at `bias`.
+///
+/// For fixed (loaded) weights a contiguous `Wᵀ` is kept: candle's CPU matmul re-packs a
+/// transposed view of the whole weight on every call, which made a beam step with 5 rows ~4×
+/// slower. Trainable weights (variables) are transposed per call so updates are seen.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: LinearWeight,
+    bias: Option<Tensor>,
+}
+
+#[derive(Debug, Clone)]
+enum LinearWeight {
+    /// A variable `[out, in]`, transposed at every call.
+    Trainable(Tensor),
+    /// A fixed weight kept only as contiguous `Wᵀ` `[in, out]`.
+    Fixed(Tensor),
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
+        let weight = if weight.track_op() {
+            LinearWeight::Trainable(weight)
+        } else {
+            LinearWeight::Fixed(weight.t()?.contiguous()?)
+        };
+        Ok(Self { weight, bias })
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let Some((&d_in, lead)) = dims.split_last() else {
+            candle_core::bail!("linear: scalar input");
+        };
+        let rows: usize = lead.iter().product();
+        let x2 = x.contiguous()?.reshape((rows, d_in))?;
+        let y = match &self.weight {
+            LinearWeight::Fixed(wt) => x2.matmul(wt)?,
+            LinearWeight::Trainable(w) => x2.matmul(&w.t()?)?,
+        };
+        let mut out_shape = lead.to_vec();
+        out_shape.push(y.dim(1)?);
+        let y = y.reshape(out_shape)?;
+        match &self.bias {
+            None => Ok(y),
+            Some(b) => y.broadcast_add(b),
+        }
+    }
+}
+
+/// A [`Linear`] with the authors' initialisation when created on a `VarMap`.
+pub fn linear(vb: &VarBuilder, d_in: usize, d_out: usize, bias: Option<BiasInit>) -> Result<Linear> {
     let weight = vb.get_with_hints((d_out, d_in), "weight", xavier(d_in, d_out))?;
     let bias = match bias {
         None => None,
@@ -37,7 +89,7 @@ pub fn linear(vb: &VarBuilder, d_in: usize, d_out: usize, bias: Option<BiasInit>
             Some(vb.get_with_hints(d_out, "bias", Init::Uniform { lo: -b, up: b })?)
         }
     };
-    Ok(candle_nn::Linear::new(weight, bias))
+    Linear::new(weight, bias)
 }
 
 /// Inverted dropout with p = 0.1, only when training.
@@ -87,8 +139,8 @@ impl LayerNorm {
 /// `LN(x + Dropout(fc2(Dropout(ReLU(fc1 x)))))` (M2's `PositionWiseFeedForward`).
 #[derive(Debug, Clone)]
 pub struct PositionWiseFeedForward {
-    fc1: candle_nn::Linear,
-    fc2: candle_nn::Linear,
+    fc1: Linear,
+    fc2: Linear,
     layer_norm: LayerNorm,
 }
 
