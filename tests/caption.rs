@@ -140,7 +140,8 @@ fn cbs_kernels_match_reference_tables() {
 
 /// Timing of one beam search (1 frame, beam 5, 20 steps) at the tiny sizes and at the paper's
 /// sizes with random weights. Not a check; run with
-/// `cargo test --release --test caption -- --ignored --nocapture beam_search_timing`.
+/// `cargo test --release --test caption -- --ignored --nocapture beam_search_timing`
+/// (`SKIP_VARMAP=1` skips the variable-backed model, which runs the slower trainable paths).
 #[test]
 #[ignore]
 fn beam_search_timing() {
