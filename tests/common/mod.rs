@@ -105,7 +105,9 @@ impl FrameModel for TestModel {
 /// stand-in; switching the suites to the real model is this one line, e.g.
 /// `Arc::new(MtlModel::load(&tiny_weights_dir(), &Device::Cpu).unwrap())`.
 pub fn model() -> Arc<dyn FrameModel> {
-    Arc::new(TestModel::instant())
+    // The real multi-task model (the tiny frame-variant fixture: a few ms per frame).
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_frame/native");
+    Arc::new(surgscene::model::mtl::MtlModel::load(&dir, &candle_core::Device::Cpu).expect("tiny fixture model"))
 }
 
 /// A server running in this process.
