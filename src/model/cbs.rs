@@ -152,6 +152,7 @@ pub fn depthwise_conv1d(x: &Tensor, kernel: &Tensor) -> Result<Tensor> {
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop, clippy::type_complexity)] // index-explicit reference sums, table literals
 mod tests {
     use super::*;
     use candle_core::DType;

@@ -148,6 +148,7 @@ fn cbs_kernel_defaults_to_sigma_one_and_can_be_replaced() {
 /// Incremental decoding with cached keys/values gives the teacher-forced logits at every
 /// position, including a `<pad>` in the middle (its row is zero in both, SPEC §11.3).
 #[test]
+#[allow(clippy::needless_range_loop)]
 fn cached_steps_equal_teacher_forcing() {
     let cfg = tiny_config(EncoderMask::BoxCount, true);
     let (model, _vm) = seeded_model(&cfg, 2);
