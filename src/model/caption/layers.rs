@@ -29,8 +29,8 @@ pub enum BiasInit {
 /// `y = x Wᵀ + b` (PyTorch `nn.Linear`), weight `[out, in]` at `weight`, bias `[out]` at `bias`.
 ///
 /// For fixed (loaded) weights a contiguous `Wᵀ` is kept: candle's CPU matmul re-packs a
-/// transposed view of the whole weight on every call, which made a beam step with 5 rows ~4×
-/// slower. Trainable weights (variables) are transposed per call so updates are seen.
+/// transposed view of the whole weight on every call, which made a 5-row × 512 × 512 matmul
+/// (one beam step's shape) 3–4× slower in isolation. Trainable weights (variables) are transposed per call so updates are seen.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: LinearWeight,
