@@ -30,7 +30,8 @@ pub enum BiasInit {
 ///
 /// For fixed (loaded) weights a contiguous `Wᵀ` is kept: candle's CPU matmul re-packs a
 /// transposed view of the whole weight on every call, which made a 5-row × 512 × 512 matmul
-/// (one beam step's shape) 3–4× slower in isolation. Trainable weights (variables) are transposed per call so updates are seen.
+/// (one beam step's shape) 3–4× slower in isolation. Trainable weights (variables) are
+/// transposed per call so optimizer updates are seen.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: LinearWeight,
