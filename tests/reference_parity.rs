@@ -15,8 +15,22 @@ use surgscene::model::mtl::MtlModel;
 use surgscene::model::validate::ValidBox;
 use surgscene::protocol::BoxInput;
 
+/// The committed tiny fixtures, or (local check at the paper's sizes) the folder named by
+/// `SURGSCENE_FIXTURES` as written by `make_fixtures.py --real`.
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+    match std::env::var_os("SURGSCENE_FIXTURES") {
+        Some(p) => PathBuf::from(p),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures"),
+    }
+}
+
+/// `tiny` / `tiny_frame`, or `real` / `real_frame` for the paper-size fixtures.
+fn set(name: &str) -> String {
+    if std::env::var_os("SURGSCENE_FIXTURES").is_some() {
+        name.replace("tiny", "real")
+    } else {
+        name.to_string()
+    }
 }
 
 fn golden(dir: &str) -> HashMap<String, Tensor> {
@@ -74,8 +88,8 @@ fn golden_file(rel: &str) -> HashMap<String, Tensor> {
 
 #[test]
 fn crop_variant_matches_reference() {
-    let g = golden("tiny");
-    let model = MtlModel::load(&fixtures().join("tiny/native"), &Device::Cpu).unwrap();
+    let g = golden(&set("tiny"));
+    let model = MtlModel::load(&fixtures().join(set("tiny")).join("native"), &Device::Cpu).unwrap();
     for x in ["a", "b"] {
         let img = to_image(&g[&format!("{x}_frame")]);
         let boxes = boxes_of(&g, &format!("{x}_boxes"), &format!("{x}_labels"));
@@ -101,7 +115,7 @@ fn crop_variant_matches_reference() {
         let out = model.forward(&img, &boxes).unwrap();
         assert_close(&format!("{x}_graph_logits"), &out.edge_logits, &g[&format!("{x}_graph_logits")]);
         assert_eq!(out.tokens, tokens(&g[&format!("{x}_beam_tokens")]), "{x}: beam tokens");
-        let gj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixtures().join("tiny/golden.json")).unwrap()).unwrap();
+        let gj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixtures().join(set("tiny")).join("golden.json")).unwrap()).unwrap();
         assert_eq!(out.caption, gj["frames"][x]["caption"].as_str().unwrap(), "{x}: caption");
         assert_eq!(out.caption_truncated, n > 6);
     }
@@ -109,9 +123,9 @@ fn crop_variant_matches_reference() {
 
 #[test]
 fn report_scores_match_reference_softmax() {
-    let g = golden("tiny");
-    let gj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixtures().join("tiny/golden.json")).unwrap()).unwrap();
-    let model = MtlModel::load(&fixtures().join("tiny/native"), &Device::Cpu).unwrap();
+    let g = golden(&set("tiny"));
+    let gj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixtures().join(set("tiny")).join("golden.json")).unwrap()).unwrap();
+    let model = MtlModel::load(&fixtures().join(set("tiny")).join("native"), &Device::Cpu).unwrap();
     let img = to_image(&g["b_frame"]);
     let boxes: Vec<BoxInput> = gj["frames"]["b"]["boxes"]
         .as_array()
@@ -131,14 +145,15 @@ fn report_scores_match_reference_softmax() {
 
 #[test]
 fn frame_variant_matches_reference() {
-    let g = golden("tiny_frame");
-    let model = MtlModel::load(&fixtures().join("tiny_frame/native"), &Device::Cpu).unwrap();
+    let g = golden(&set("tiny_frame"));
+    let model = MtlModel::load(&fixtures().join(set("tiny_frame")).join("native"), &Device::Cpu).unwrap();
     let img = to_image(&g["frame"]);
     let boxes = boxes_of(&g, "boxes", "labels");
     let bx: Vec<[i64; 4]> = boxes.iter().map(|b| b.bbox).collect();
     let input = model.extractor.preprocess(&img, &bx, &Device::Cpu).unwrap();
     assert_close("frame_input", &input, &g["frame_input"]);
-    let rois = surgscene::model::extractor::frame_rois(&bx, img.dimensions(), [128, 96]);
+    let (_, _, ih, iw) = g["frame_input"].dims4().unwrap();
+    let rois = surgscene::model::extractor::frame_rois(&bx, img.dimensions(), [iw, ih]);
     assert_close("roi_boxes", &Tensor::from_vec(rois.concat(), (bx.len(), 4), &Device::Cpu).unwrap(), &g["roi_boxes"]);
     // RoIAlign on the reference trunk output, forward and backward.
     let trunk = g["trunk_out"].squeeze(0).unwrap();
@@ -147,7 +162,8 @@ fn frame_variant_matches_reference() {
     let var = candle_core::Var::from_tensor(&trunk).unwrap();
     let out = surgscene::model::extractor::roi_align::roi_align(var.as_tensor(), &rois, 1.0 / 32.0, 4, 2).unwrap();
     // ours: [N, bins, C]; reference weights: [N, C, 4, 4]
-    let w = g["roi_grad_weights"].reshape((bx.len(), 64, 16)).unwrap().transpose(1, 2).unwrap();
+    let c = trunk.dim(0).unwrap();
+    let w = g["roi_grad_weights"].reshape((bx.len(), c, 16)).unwrap().transpose(1, 2).unwrap();
     let grads = out.mul(&w).unwrap().sum_all().unwrap().backward().unwrap();
     assert_close("roi_grad", &grads.get(var.as_tensor()).unwrap().unsqueeze(0).unwrap(), &g["roi_grad"]);
     // The whole forward.
@@ -161,7 +177,7 @@ fn frame_variant_matches_reference() {
 /// `surgscene convert` on the authors' formats gives exactly the reference's native tensors.
 #[test]
 fn convert_imports_the_authors_checkpoints() {
-    let t = fixtures().join("tiny");
+    let t = fixtures().join(set("tiny"));
     let bin = env!("CARGO_BIN_EXE_surgscene");
     let want = candle_core::safetensors::load(t.join("native/model.safetensors"), &Device::Cpu).unwrap();
     let tmp = tempfile::tempdir().unwrap();
@@ -211,7 +227,7 @@ fn convert_imports_the_authors_checkpoints() {
 
 #[test]
 fn convert_names_the_bad_file_and_key() {
-    let t = fixtures().join("tiny");
+    let t = fixtures().join(set("tiny"));
     let bin = env!("CARGO_BIN_EXE_surgscene");
     let tmp = tempfile::tempdir().unwrap();
     // A caption checkpoint given where the graph belongs: the missing key is named.

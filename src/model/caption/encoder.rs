@@ -55,14 +55,11 @@ impl CaptionEncoder {
     pub fn new(cfg: &CaptionConfig, d_in: usize, vb: &VarBuilder) -> Result<Self> {
         let kernel = if cfg.cbs {
             let name = "kernel1.weight";
-            let k = if vb.contains_tensor(name) {
-                // Stored kernels are used as they are, never rebuilt from σ (SPEC §2.3).
-                vb.get((cfg.regions, 1, KERNEL_SIZE), name)?
-            } else {
-                // A fresh model (e.g. a VarMap for training) starts at σ = 1; the kernel is a
-                // fixed buffer, not a trainable variable.
-                cbs::log_kernel_1d(INITIAL_SIGMA, KERNEL_SIZE, cfg.regions, vb.device())?
-            };
+            // Stored kernels are used as they are, never rebuilt from σ (SPEC §2.3). A fresh
+            // model gets a variable too (zeros here), so that the kernel is saved with the
+            // weights and the curriculum can rewrite it in place: `model::init` installs the
+            // σ = 1 kernel into every fresh CBS variable. It is excluded from the optimiser.
+            let k = vb.get_with_hints((cfg.regions, 1, KERNEL_SIZE), name, candle_nn::Init::Const(0.0))?;
             Some(k.detach())
         } else {
             None

@@ -44,7 +44,10 @@ fn seeded_model(cfg: &CaptionConfig, seed: u64) -> (CaptionModel, VarMap) {
         let var = &data[name];
         let dims = var.dims().to_vec();
         let n: usize = dims.iter().product();
-        let vals: Vec<f32> = if dims.len() >= 2 {
+        let vals: Vec<f32> = if name.ends_with("kernel1.weight") {
+            // The CBS kernel is a fixed buffer: σ = 1, as `model::init` installs it.
+            crate::model::cbs::log_kernel_1d(1.0, dims[2], dims[0], &Device::Cpu).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        } else if dims.len() >= 2 {
             let a = (6.0 / (dims[0] + dims[1]) as f32).sqrt();
             (0..n).map(|_| rng.random_range(-a..a)).collect()
         } else if name.ends_with("layer_norm.weight") {
@@ -126,14 +129,16 @@ fn rejects_bad_inputs() {
 }
 
 #[test]
-fn cbs_kernel_defaults_to_sigma_one_and_can_be_replaced() {
+fn cbs_kernel_is_a_saved_variable_and_can_be_replaced() {
     let cfg = tiny_config(EncoderMask::Reference, true);
     let (mut model, varmap) = seeded_model(&cfg, 1);
     let k = model.cbs_kernel().unwrap();
     assert_eq!(k.dims(), &[6, 1, 3]);
     let taps: Vec<f32> = k.i((0, 0)).unwrap().to_vec1().unwrap();
     assert!((taps[1] - 0.622459).abs() < 1e-6 && (taps[0] - 0.188770).abs() < 1e-6);
-    assert!(!varmap.data().lock().unwrap().contains_key("encoder.kernel1.weight"), "kernel is a buffer, not a variable");
+    // A variable (so it is saved with the weights and the curriculum rewrites it in place);
+    // `train::step::trainable_vars` keeps it out of the optimiser.
+    assert!(varmap.data().lock().unwrap().contains_key("encoder.kernel1.weight"), "kernel is saved with the weights");
     let feats = features(&[3], 5);
     let (e1, _) = model.encode(&feats, &[3], false).unwrap();
     model.set_cbs_kernel(crate::model::cbs::log_kernel_1d(0.985f64.powi(24), 3, 6, &Device::Cpu).unwrap());
