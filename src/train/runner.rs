@@ -58,7 +58,7 @@ pub fn run_stage(
     let dir = RunDir::create(&stage.run.root.join(&stage.name))?;
     let mut state = match dir.resume_state() {
         Some(s) if s.stage == stage.name => s,
-        _ => ResumeState { stage: stage.name.clone(), epoch: 0, best_acc: f64::NEG_INFINITY, best_cider: f64::NEG_INFINITY },
+        _ => ResumeState { stage: stage.name.clone(), epoch: 0, best_acc: -1.0, best_cider: -1.0 },
     };
     let start_epoch = if state.epoch > 0 { state.epoch } else { 0 };
     let mut records = vec![];
