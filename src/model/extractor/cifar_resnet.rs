@@ -8,6 +8,9 @@ use candle_nn::VarBuilder;
 
 use super::conv_bn::{global_avg_pool, ConvBn, ConvSpec};
 
+/// The ResNet BasicBlock shared by both extractors: conv3×3 (stride) → [CBS] → BN → ReLU →
+/// conv3×3 → [CBS] → BN, plus the identity or a 1×1 projection shortcut (`shortcut.0/1` in the
+/// authors' CIFAR net, `downsample.0/1` in torchvision's).
 pub struct BasicBlock {
     pub conv1: ConvBn,
     pub conv2: ConvBn,
@@ -15,7 +18,11 @@ pub struct BasicBlock {
 }
 
 impl BasicBlock {
-    fn new(cin: usize, planes: usize, stride: usize, cbs: bool, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cin: usize, planes: usize, stride: usize, cbs: bool, vb: VarBuilder) -> Result<Self> {
+        Self::with_shortcut_name(cin, planes, stride, cbs, "shortcut", vb)
+    }
+
+    pub fn with_shortcut_name(cin: usize, planes: usize, stride: usize, cbs: bool, shortcut_name: &str, vb: VarBuilder) -> Result<Self> {
         let k = |name: &str| if cbs { Some(vb.pp(name)) } else { None };
         let conv1 = ConvBn::new(
             ConvSpec { cin, cout: planes, k: 3, stride, padding: 1 },
@@ -32,9 +39,9 @@ impl BasicBlock {
         let shortcut = if stride != 1 || cin != planes {
             Some(ConvBn::new(
                 ConvSpec { cin, cout: planes, k: 1, stride, padding: 0 },
-                vb.pp("shortcut.0"),
+                vb.pp(format!("{shortcut_name}.0")),
                 None,
-                vb.pp("shortcut.1"),
+                vb.pp(format!("{shortcut_name}.1")),
             )?)
         } else {
             None
@@ -42,7 +49,7 @@ impl BasicBlock {
         Ok(Self { conv1, conv2, shortcut })
     }
 
-    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let h = self.conv1.forward_t(x, train)?.relu()?;
         let h = self.conv2.forward_t(&h, train)?;
         let s = match &self.shortcut {
@@ -52,7 +59,7 @@ impl BasicBlock {
         (h + s)?.relu()
     }
 
-    fn units_mut(&mut self) -> Vec<&mut ConvBn> {
+    pub fn units_mut(&mut self) -> Vec<&mut ConvBn> {
         let mut v = vec![&mut self.conv1, &mut self.conv2];
         if let Some(s) = self.shortcut.as_mut() {
             v.push(s);

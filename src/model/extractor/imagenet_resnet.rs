@@ -5,46 +5,12 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::cifar_resnet::BasicBlock;
 use super::conv_bn::{ConvBn, ConvSpec};
-
-pub struct Block {
-    conv1: ConvBn,
-    conv2: ConvBn,
-    downsample: Option<ConvBn>,
-}
-
-impl Block {
-    fn new(cin: usize, planes: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
-        let conv1 = ConvBn::new(ConvSpec { cin, cout: planes, k: 3, stride, padding: 1 }, vb.pp("conv1"), None, vb.pp("bn1"))?;
-        let conv2 =
-            ConvBn::new(ConvSpec { cin: planes, cout: planes, k: 3, stride: 1, padding: 1 }, vb.pp("conv2"), None, vb.pp("bn2"))?;
-        let downsample = if stride != 1 || cin != planes {
-            Some(ConvBn::new(
-                ConvSpec { cin, cout: planes, k: 1, stride, padding: 0 },
-                vb.pp("downsample.0"),
-                None,
-                vb.pp("downsample.1"),
-            )?)
-        } else {
-            None
-        };
-        Ok(Self { conv1, conv2, downsample })
-    }
-
-    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let h = self.conv1.forward_t(x, train)?.relu()?;
-        let h = self.conv2.forward_t(&h, train)?;
-        let s = match &self.downsample {
-            Some(d) => d.forward_t(x, train)?,
-            None => x.clone(),
-        };
-        (h + s)?.relu()
-    }
-}
 
 pub struct ImageNetResNet18 {
     stem: ConvBn,
-    blocks: Vec<Block>,
+    blocks: Vec<BasicBlock>,
 }
 
 impl ImageNetResNet18 {
@@ -56,7 +22,7 @@ impl ImageNetResNet18 {
             let planes = base_width << layer;
             for b in 0..2 {
                 let stride = if layer > 0 && b == 0 { 2 } else { 1 };
-                blocks.push(Block::new(cin, planes, stride, vb.pp(format!("layer{}.{b}", layer + 1)))?);
+                blocks.push(BasicBlock::with_shortcut_name(cin, planes, stride, false, "downsample", vb.pp(format!("layer{}.{b}", layer + 1)))?);
                 cin = planes;
             }
         }
@@ -78,11 +44,7 @@ impl ImageNetResNet18 {
     pub fn units_mut(&mut self) -> Vec<&mut ConvBn> {
         let mut v = vec![&mut self.stem];
         for b in &mut self.blocks {
-            v.push(&mut b.conv1);
-            v.push(&mut b.conv2);
-            if let Some(d) = b.downsample.as_mut() {
-                v.push(d);
-            }
+            v.extend(b.units_mut());
         }
         v
     }
