@@ -116,3 +116,49 @@ fn report_has_exactly_the_instrument_to_tissue_edges() {
     assert_eq!(r.edges.len(), 7);
     assert!(r.notes.iter().any(|n| n.contains("first 6")));
 }
+
+/// Finite-difference check of `f` (a scalar function of one tensor) at `x`.
+fn check_grad(name: &str, x: &[f32], shape: &[usize], f: &dyn Fn(&Tensor) -> Tensor) {
+    let dev = Device::Cpu;
+    let var = Var::from_tensor(&Tensor::from_vec(x.to_vec(), shape, &dev).unwrap()).unwrap();
+    let g = f(var.as_tensor()).backward().unwrap();
+    let g = g.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let eps = 1e-2f32;
+    for i in 0..x.len() {
+        let at = |d: f32| {
+            let mut p = x.to_vec();
+            p[i] += d;
+            f(&Tensor::from_vec(p, shape, &dev).unwrap()).to_scalar::<f32>().unwrap()
+        };
+        let num = (at(eps) - at(-eps)) / (2.0 * eps);
+        assert!((num - g[i]).abs() < 2e-3 * (1.0 + num.abs()), "{name}: grad[{i}] analytic {} numeric {num}", g[i]);
+    }
+}
+
+#[test]
+fn custom_ops_backward_match_finite_differences() {
+    use surgscene::model::extractor::{conv_bn::depthwise3x3, im2col};
+    let dev = Device::Cpu;
+    let vals = |n: usize, k: usize| -> Vec<f32> { (0..n).map(|i| (((i * 37 + k) % 29) as f32 / 29.0) - 0.45).collect() };
+    // The CBS 2-D depthwise kernel between conv and BN (input gradient; the kernel is fixed).
+    let kernel = surgscene::model::cbs::log_kernel_2d(0.59049, 3, 2, &dev).unwrap();
+    let w = Tensor::from_vec(vals(2 * 2 * 4 * 5, 3), (2, 2, 4, 5), &dev).unwrap();
+    check_grad("depthwise3x3", &vals(2 * 2 * 4 * 5, 1), &[2, 2, 4, 5], &|t| depthwise3x3(t, &kernel).unwrap().mul(&w).unwrap().sum_all().unwrap());
+    // The 1-D LoG over the graph's edge input / the caption regions.
+    let k1 = surgscene::model::cbs::log_kernel_1d(0.739136, 3, 3, &dev).unwrap();
+    let w1 = Tensor::from_vec(vals(2 * 3 * 7, 5), (2, 3, 7), &dev).unwrap();
+    check_grad("depthwise_conv1d", &vals(2 * 3 * 7, 2), &[2, 3, 7], &|t| {
+        surgscene::model::cbs::depthwise_conv1d(t, &k1).unwrap().mul(&w1).unwrap().sum_all().unwrap()
+    });
+    // The im2col convolution used in training: gradients w.r.t. input and weight.
+    let wt = Tensor::from_vec(vals(3 * 2 * 3 * 3, 7), (3, 2, 3, 3), &dev).unwrap();
+    let xin = Tensor::from_vec(vals(2 * 5 * 6, 4), (1, 2, 5, 6), &dev).unwrap();
+    check_grad("im2col input", &vals(2 * 5 * 6, 4), &[1, 2, 5, 6], &|t| im2col::conv2d(t, &wt, 1, 2).unwrap().sqr().unwrap().sum_all().unwrap());
+    check_grad("im2col weight", &vals(3 * 2 * 3 * 3, 7), &[3, 2, 3, 3], &|t| im2col::conv2d(&xin, t, 1, 2).unwrap().sqr().unwrap().sum_all().unwrap());
+    // Losses: MultiLabelSoftMargin and the caption CE with label smoothing.
+    check_grad("multilabel_soft_margin", &vals(2 * 13, 9), &[2, 13], &|t| surgscene::train::losses::multilabel_soft_margin(t, &[3, 7]).unwrap());
+    let tokens = Tensor::new(&[[2u32, 5, 7, 3, 1]], &dev).unwrap();
+    check_grad("caption_ce", &vals(5 * 9, 6), &[1, 5, 9], &|t| surgscene::train::losses::caption_ce(t, &tokens, 1, 0.1).unwrap());
+    let z = vals(4 * 3, 8);
+    check_grad("supcon", &z, &[4, 3], &|t| surgscene::train::losses::supcon(t, &[0, 1, 0, 1], 0.5).unwrap());
+}
