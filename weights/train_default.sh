@@ -19,26 +19,27 @@ log() { echo "[$(date -u +%H:%M:%S)] $*"; }
     --frame-size 320x256 --seed 1 --name surgscene-default --out init
 
 # 3. CICL extractor: period 0 = source classes 0-8 (SD train), period 1 = novel 9-10 (TD train).
+# Each stage is skipped when its output exists, so an interrupted recipe can be re-run.
 log "extractor"
-$S train extractor --init init --data sd --split sd-train --novel-data td --novel-split td-train \
+[ -d ext/model ] || $S train extractor --init init --data sd --split sd-train --novel-data td --novel-split td-train \
     --every 4 --epochs 3 --ft-epochs 1 --batch 8 --lr 1e-3 --seed 1 --out ext --quiet
 
 # 4. STL heads on the frozen extractor, source domain (D1 for the graph).
 log "caption (SD)"
-$S train caption --weights ext/model --data sd --split sd-train --val-split sd-val --max-val-frames 48 \
-    --epochs 30 --batch 16 --lr 5e-4 --feature-bn eval --seed 1 --out cap-sd --quiet
+[ -d cap-sd/model ] || $S train caption --weights ext/model --data sd --split sd-train --val-split sd-val --max-val-frames 48 \
+    --epochs 7 --batch 16 --lr 5e-4 --feature-bn eval --seed 1 --out cap-sd --quiet
 log "graph (D1 SD -> D2 TD)"
-$S train graph --weights cap-sd/caption/best_caption --data sd --split sd-train --val-split sd-val \
-    --max-val-frames 48 --target-data td --target-split td-train --stages d1,d2 --epochs-d1 40 --epochs-d2 20 \
+[ -d graph/model ] || $S train graph --weights cap-sd/caption/best_caption --data sd --split sd-train --val-split sd-val \
+    --max-val-frames 24 --target-data td --target-split td-train --stages d1,d2 --epochs-d1 10 --epochs-d2 5 \
     --lr 1e-3 --replay 48 --batch 16 --feature-bn eval --seed 1 --out graph --quiet
 
 # 5. Few-shot caption adaptation: the SD caption head fine-tuned on TD train.
 log "caption (few-shot TD)"
-$S train caption --weights graph/model --data td --split td-train --val-split td-val --max-val-frames 48 \
-    --epochs 15 --batch 16 --lr 2e-4 --feature-bn eval --seed 1 --out cap-td --quiet
+[ -d cap-td/model ] || $S train caption --weights graph/model --data td --split td-train --val-split td-val --max-val-frames 24 \
+    --epochs 5 --batch 16 --lr 2e-4 --feature-bn eval --seed 1 --out cap-td --quiet
 
 # 6. Task-aware MTL, few-shot fine-tuning (MTL-FT) on TD train, extractor trainable.
 log "mtl-ft (few-shot)"
-$S train mtl --regime ta-ft --adapt few-shot --weights cap-td/model --data td --split td-train \
-    --val-split td-val --max-val-frames 48 --epochs 3 --batch 4 --lr 5e-5 --seed 1 --out mtl --quiet
+[ -d mtl/model ] || $S train mtl --regime ta-ft --adapt few-shot --weights cap-td/model --data td --split td-train \
+    --val-split td-val --max-val-frames 24 --epochs 2 --batch 4 --lr 5e-5 --seed 1 --out mtl --quiet
 log "done"
