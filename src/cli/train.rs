@@ -61,14 +61,14 @@ pub struct Common {
     pub out: PathBuf,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Use at most this many training frames (quick runs, tests).
+    /// Use at most the first N training frames (quick runs, tests).
     #[arg(long)]
     pub max_frames: Option<usize>,
     /// Keep every N-th frame of the training split (consecutive video frames are near
     /// duplicates; subsampling trades little signal for a lot of time).
     #[arg(long, default_value_t = 1)]
     pub every: usize,
-    /// Use at most this many validation frames.
+    /// Use at most the first N validation frames (in sequence order).
     #[arg(long)]
     pub max_val_frames: Option<usize>,
     /// `cpu`, or `cuda` when built with the `cuda` feature.
