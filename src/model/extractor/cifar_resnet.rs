@@ -18,10 +18,6 @@ pub struct BasicBlock {
 }
 
 impl BasicBlock {
-    pub fn new(cin: usize, planes: usize, stride: usize, cbs: bool, vb: VarBuilder) -> Result<Self> {
-        Self::with_shortcut_name(cin, planes, stride, cbs, "shortcut", vb)
-    }
-
     pub fn with_shortcut_name(cin: usize, planes: usize, stride: usize, cbs: bool, shortcut_name: &str, vb: VarBuilder) -> Result<Self> {
         let k = |name: &str| if cbs { Some(vb.pp(name)) } else { None };
         let conv1 = ConvBn::new(
@@ -68,6 +64,22 @@ impl BasicBlock {
     }
 }
 
+/// The four ResNet18 layers (`layer1`–`layer4`, two BasicBlocks each, widths base·1/2/4/8,
+/// stride 2 at the first block of layers 2–4): shared by both extractors.
+pub fn resnet18_layers(base_width: usize, cbs: bool, shortcut_name: &str, vb: &VarBuilder) -> Result<Vec<BasicBlock>> {
+    let mut blocks = vec![];
+    let mut cin = base_width;
+    for layer in 0..4 {
+        let planes = base_width << layer;
+        for b in 0..2 {
+            let stride = if layer > 0 && b == 0 { 2 } else { 1 };
+            blocks.push(BasicBlock::with_shortcut_name(cin, planes, stride, cbs, shortcut_name, vb.pp(format!("layer{}.{b}", layer + 1)))?);
+            cin = planes;
+        }
+    }
+    Ok(blocks)
+}
+
 pub struct CifarResNet18 {
     pub stem: ConvBn,
     pub blocks: Vec<BasicBlock>,
@@ -81,17 +93,7 @@ impl CifarResNet18 {
             cbs.then(|| vb.pp("kernel1")),
             vb.pp("bn1"),
         )?;
-        let mut blocks = vec![];
-        let mut cin = base_width;
-        for layer in 0..4 {
-            let planes = base_width << layer;
-            for b in 0..2 {
-                let stride = if layer > 0 && b == 0 { 2 } else { 1 };
-                blocks.push(BasicBlock::new(cin, planes, stride, cbs, vb.pp(format!("layer{}.{b}", layer + 1)))?);
-                cin = planes;
-            }
-        }
-        Ok(Self { stem, blocks })
+        Ok(Self { stem, blocks: resnet18_layers(base_width, cbs, "shortcut", &vb)? })
     }
 
     /// `x [B, 3, 224, 224]` in [0, 1] RGB → pooled features `[B, 8·base_width]` (post-ReLU).

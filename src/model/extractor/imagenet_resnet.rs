@@ -5,7 +5,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::cifar_resnet::BasicBlock;
+use super::cifar_resnet::{resnet18_layers, BasicBlock};
 use super::conv_bn::{ConvBn, ConvSpec};
 
 pub struct ImageNetResNet18 {
@@ -16,17 +16,7 @@ pub struct ImageNetResNet18 {
 impl ImageNetResNet18 {
     pub fn new(base_width: usize, vb: VarBuilder) -> Result<Self> {
         let stem = ConvBn::new(ConvSpec { cin: 3, cout: base_width, k: 7, stride: 2, padding: 3 }, vb.pp("conv1"), None, vb.pp("bn1"))?;
-        let mut blocks = vec![];
-        let mut cin = base_width;
-        for layer in 0..4 {
-            let planes = base_width << layer;
-            for b in 0..2 {
-                let stride = if layer > 0 && b == 0 { 2 } else { 1 };
-                blocks.push(BasicBlock::with_shortcut_name(cin, planes, stride, false, "downsample", vb.pp(format!("layer{}.{b}", layer + 1)))?);
-                cin = planes;
-            }
-        }
-        Ok(Self { stem, blocks })
+        Ok(Self { stem, blocks: resnet18_layers(base_width, false, "downsample", &vb)? })
     }
 
     /// `x [B, 3, H, W]` in [0, 1] RGB → the stride-32 feature map `[B, 8·base_width, H/32, W/32]`.
