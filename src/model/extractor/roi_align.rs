@@ -8,31 +8,26 @@
 
 use candle_core::{Result, Tensor};
 
+/// The two neighbouring indices along an axis of length `n` and the fraction towards the
+/// second, with torchvision's rule: clamp below at 0, and at the last index both taps coincide.
+fn axis_taps(v: f32, n: usize) -> (usize, usize, f32) {
+    let v = v.max(0.0);
+    let lo = v as usize;
+    if lo >= n - 1 {
+        (n - 1, n - 1, 0.0)
+    } else {
+        (lo, lo + 1, v - lo as f32)
+    }
+}
+
 /// Accumulate the bilinear weights of the point (y, x) on an `h × w` map into `row`,
 /// with torchvision's border rules.
-fn add_bilinear(row: &mut [f32], h: usize, w: usize, mut y: f32, mut x: f32, weight: f32) {
+fn add_bilinear(row: &mut [f32], h: usize, w: usize, y: f32, x: f32, weight: f32) {
     if y < -1.0 || y > h as f32 || x < -1.0 || x > w as f32 {
         return;
     }
-    y = y.max(0.0);
-    x = x.max(0.0);
-    let (mut y0, mut x0) = (y as usize, x as usize);
-    let (y1, x1);
-    if y0 >= h - 1 {
-        y0 = h - 1;
-        y1 = h - 1;
-        y = y0 as f32;
-    } else {
-        y1 = y0 + 1;
-    }
-    if x0 >= w - 1 {
-        x0 = w - 1;
-        x1 = w - 1;
-        x = x0 as f32;
-    } else {
-        x1 = x0 + 1;
-    }
-    let (ly, lx) = (y - y0 as f32, x - x0 as f32);
+    let (y0, y1, ly) = axis_taps(y, h);
+    let (x0, x1, lx) = axis_taps(x, w);
     let (hy, hx) = (1.0 - ly, 1.0 - lx);
     row[y0 * w + x0] += weight * hy * hx;
     row[y0 * w + x1] += weight * hy * lx;
