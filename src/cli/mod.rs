@@ -1,10 +1,14 @@
 //! The `surgscene` command line: one subcommand a verb, one file a subcommand.
 
+use std::ffi::OsString;
+
 use clap::{Parser, Subcommand};
 
+pub mod config_file;
 pub mod convert;
 pub mod data;
 pub mod eval;
+pub mod experiment;
 pub mod infer;
 pub mod init;
 pub mod score;
@@ -13,7 +17,7 @@ pub mod synth;
 pub mod train;
 
 #[derive(Debug, Parser)]
-#[command(name = "surgscene", version, about = "Surgical scene understanding: captions and tool–tissue interaction graphs per frame")]
+#[command(name = "surgscene", version, args_override_self = true, about = "Surgical scene understanding: captions and tool–tissue interaction graphs per frame")]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -39,6 +43,8 @@ pub enum Command {
     Eval(eval::Args),
     /// Compute caption or interaction metrics from JSON files (SPEC §8).
     Score(score::Args),
+    /// Run a whole study: `experiment paper` reproduces the paper's Tables 1–2 on synthetic data.
+    Experiment(experiment::Args),
 }
 
 /// Run a parsed command line.
@@ -53,5 +59,41 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Score(a) => score::run(a),
+        Command::Experiment(a) => experiment::run(a),
+    }
+}
+
+/// Parse a command line, with every `--config FILE` expanded into the flags it holds
+/// ([`config_file`]); flags given twice take the last value.
+pub fn parse(args: Vec<OsString>) -> anyhow::Result<Cli> {
+    let (args, files) = config_file::expand(args)?;
+    Cli::try_parse_from(args).map_err(|e| {
+        let from = files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", ");
+        if from.is_empty() {
+            anyhow::Error::new(e)
+        } else {
+            anyhow::Error::new(e).context(format!("in the command line with the flags of {from}"))
+        }
+    })
+}
+
+/// [`parse`] for `main`: clap's own help/usage output and exit codes, plus config-file errors.
+pub fn parse_or_exit(args: Vec<OsString>) -> Cli {
+    let (args, files) = match config_file::expand(args) {
+        Ok(x) => x,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(2);
+        }
+    };
+    match Cli::try_parse_from(args) {
+        Ok(c) => c,
+        Err(e) => {
+            if !files.is_empty() && e.use_stderr() {
+                let from = files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(", ");
+                eprintln!("note: this command line includes the flags of {from}");
+            }
+            e.exit()
+        }
     }
 }

@@ -44,6 +44,10 @@ pub enum StageCmd {
 /// Flags every stage has.
 #[derive(Debug, Clone, clap::Args)]
 pub struct Common {
+    /// Read flag values from a TOML or JSON file (keys = long flag names); flags written
+    /// after `--config` override it.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
     /// Dataset root (EndoVis18/TORS layout).
     #[arg(long)]
     pub data: PathBuf,
@@ -68,9 +72,13 @@ pub struct Common {
     /// duplicates; subsampling trades little signal for a lot of time).
     #[arg(long, default_value_t = 1)]
     pub every: usize,
-    /// Use at most the first N validation frames (in sequence order).
+    /// Use at most the first N validation frames (in sequence order; after --val-every).
     #[arg(long)]
     pub max_val_frames: Option<usize>,
+    /// Keep every N-th validation frame: a strided subset covers every sequence, where
+    /// --max-val-frames alone would score only the first ones.
+    #[arg(long, default_value_t = 1)]
+    pub val_every: usize,
     /// `cpu`, or `cuda` when built with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -226,6 +234,13 @@ pub struct MtlArgs {
     pub lr: f64,
     #[arg(long, default_value_t = 0.1)]
     pub label_smoothing: f64,
+    /// Also train on this dataset (e.g. source-domain frames while adapting to the target,
+    /// against forgetting); its frames are appended to the training set every epoch.
+    #[arg(long)]
+    pub replay_data: Option<PathBuf>,
+    /// Split of --replay-data.
+    #[arg(long, default_value = "all")]
+    pub replay_split: String,
 }
 
 pub fn device(name: &str) -> anyhow::Result<Device> {
@@ -245,6 +260,9 @@ pub fn load_frames(root: &Path, split: &str, model: &MtlModel, limit: Option<usi
 pub fn load_frames_every(root: &Path, split: &str, model: &MtlModel, limit: Option<usize>, every: usize) -> anyhow::Result<Vec<TrainFrame>> {
     let split = Split::parse(split)?;
     let mut ds = Dataset::open(root, &split).with_context(|| format!("{}: cannot open split {}", root.display(), split.name()))?;
+    if every == 0 {
+        bail!("--every / --val-every must be at least 1");
+    }
     if every > 1 {
         ds.frames = ds.frames.into_iter().enumerate().filter(|(i, _)| i % every == 0).map(|(_, f)| f).collect();
     }
@@ -261,7 +279,7 @@ pub fn load_frames_every(root: &Path, split: &str, model: &MtlModel, limit: Opti
 
 fn val_frames(c: &Common, model: &MtlModel) -> anyhow::Result<Option<Vec<TrainFrame>>> {
     match &c.val_split {
-        Some(s) => Ok(Some(load_frames(c.val_data.as_ref().unwrap_or(&c.data), s, model, c.max_val_frames)?)),
+        Some(s) => Ok(Some(load_frames_every(c.val_data.as_ref().unwrap_or(&c.data), s, model, c.max_val_frames, c.val_every)?)),
         None => Ok(None),
     }
 }
@@ -483,6 +501,11 @@ fn graph(a: GraphArgs) -> anyhow::Result<()> {
     finish(&run, &config, &varmap, "graph head")
 }
 
+/// The sub-folder of an MTL run holding its `last/`, `best_graph/`, `best_caption/`.
+pub fn mtl_stage_name(regime: Regime) -> String {
+    format!("mtl-{regime:?}").to_lowercase()
+}
+
 /// Task-aware assembly (Alg. 1 steps 1–4): extractor, caption and graph from three folders.
 pub fn assemble(extractor: &Path, caption: &Path, graph: &Path, out: &Path) -> anyhow::Result<()> {
     let (cfg_e, we) = crate::weights::native::read_folder(extractor)?;
@@ -541,7 +564,10 @@ fn mtl(a: MtlArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&scores)?);
         return finish(&run, &config, &varmap, "task-aware MTL (assembled)");
     }
-    let frames = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
+    let mut frames = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
+    if let Some(r) = &a.replay_data {
+        frames.extend(load_frames_every(r, &a.replay_split, &model, c.max_frames, c.every)?);
+    }
     let teacher = match a.regime {
         Regime::Kd => Some(MtlModel::load(a.teacher.as_ref().unwrap_or(&init), &dev)?),
         _ => None,
@@ -558,7 +584,7 @@ fn mtl(a: MtlArgs) -> anyhow::Result<()> {
         lr: a.lr,
     };
     let mut opt = Some(hooks.optimizer()?);
-    let name = format!("mtl-{:?}", a.regime).to_lowercase();
+    let name = mtl_stage_name(a.regime);
     run_stage(&stage(c, &name, a.epochs, a.batch, &run, val.as_deref()), &model, &config, &varmap, &mut hooks, &mut opt)?;
     finish(&run, &config, &varmap, "MTL")
 }
