@@ -82,6 +82,14 @@ pub struct Common {
     /// `cpu`, or `cuda` when built with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Also train on this dataset (e.g. source-domain frames while adapting to the target,
+    /// against forgetting): its frames join the training set of the caption, graph (D1) and
+    /// MTL stages, subsampled by --every like the primary data.
+    #[arg(long)]
+    pub mix_data: Option<PathBuf>,
+    /// Split of --mix-data.
+    #[arg(long, default_value = "all")]
+    pub mix_split: String,
     /// Continue an interrupted run from its last completed epoch.
     #[arg(long)]
     pub resume: bool,
@@ -234,13 +242,6 @@ pub struct MtlArgs {
     pub lr: f64,
     #[arg(long, default_value_t = 0.1)]
     pub label_smoothing: f64,
-    /// Also train on this dataset (e.g. source-domain frames while adapting to the target,
-    /// against forgetting); its frames are appended to the training set every epoch.
-    #[arg(long)]
-    pub replay_data: Option<PathBuf>,
-    /// Split of --replay-data.
-    #[arg(long, default_value = "all")]
-    pub replay_split: String,
 }
 
 pub fn device(name: &str) -> anyhow::Result<Device> {
@@ -273,6 +274,15 @@ pub fn load_frames_every(root: &Path, split: &str, model: &MtlModel, limit: Opti
     }
     if frames.is_empty() {
         bail!("{}: split {} has no captioned frames with instruments", root.display(), split.name());
+    }
+    Ok(frames)
+}
+
+/// The training frames of a stage: `--data`/`--split`, plus `--mix-data` when given.
+fn training_frames(c: &Common, model: &MtlModel) -> anyhow::Result<Vec<TrainFrame>> {
+    let mut frames = load_frames_every(&c.data, &c.split, model, c.max_frames, c.every)?;
+    if let Some(r) = &c.mix_data {
+        frames.extend(load_frames_every(r, &c.mix_split, model, c.max_frames, c.every)?);
     }
     Ok(frames)
 }
@@ -419,7 +429,7 @@ fn caption(a: CaptionArgs) -> anyhow::Result<()> {
     let (model, varmap) = starting_model(c, Some(&a.weights), reinit, &dev)?;
     let config = with_provenance(model.config.clone(), "caption");
     let run = RunDir::create(&c.out)?;
-    let frames = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
+    let frames = training_frames(c, &model)?;
     let val = val_frames(c, &model)?;
     let feats = cache_features(&model, &frames, a.feature_bn)?;
     let lr = if a.lr == "reference" {
@@ -443,7 +453,7 @@ fn graph(a: GraphArgs) -> anyhow::Result<()> {
     let (model, varmap) = starting_model(c, Some(&a.weights), reinit, &dev)?;
     let config = with_provenance(model.config.clone(), "graph");
     let run = RunDir::create(&c.out)?;
-    let src = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
+    let src = training_frames(c, &model)?;
     let src_feats = cache_features(&model, &src, a.feature_bn)?;
     let val = val_frames(c, &model)?;
     let tgt = match &a.target_data {
@@ -564,10 +574,7 @@ fn mtl(a: MtlArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&scores)?);
         return finish(&run, &config, &varmap, "task-aware MTL (assembled)");
     }
-    let mut frames = load_frames_every(&c.data, &c.split, &model, c.max_frames, c.every)?;
-    if let Some(r) = &a.replay_data {
-        frames.extend(load_frames_every(r, &a.replay_split, &model, c.max_frames, c.every)?);
-    }
+    let frames = training_frames(c, &model)?;
     let teacher = match a.regime {
         Regime::Kd => Some(MtlModel::load(a.teacher.as_ref().unwrap_or(&init), &dev)?),
         _ => None,
