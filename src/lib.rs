@@ -7,6 +7,7 @@
 //! `protocol` holds the wire types; `cli` one file per subcommand.
 
 pub mod cli;
+pub mod client;
 pub mod data;
 pub mod engine;
 pub mod eval;

@@ -9,6 +9,7 @@ pub mod infer;
 pub mod init;
 pub mod score;
 pub mod serve;
+pub mod stream;
 pub mod synth;
 pub mod train;
 
@@ -23,6 +24,8 @@ pub struct Cli {
 pub enum Command {
     /// Serve a model over HTTP and WebSocket (the default: `weights/`).
     Serve(serve::Args),
+    /// Send a folder of frames to a server as a live stream; print per-frame latency and a summary.
+    Stream(stream::Args),
     /// Run the model on one frame and print its report.
     Infer(infer::Args),
     /// Write a randomly initialised model (reference initialisation) as a weights folder.
@@ -45,6 +48,7 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => serve::run(args),
+        Command::Stream(a) => stream::run(a),
         Command::Infer(a) => infer::run(a),
         Command::Init(a) => init::run(a),
         Command::Convert(a) => convert::run(a),

@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
+use crate::client::demo;
 use crate::engine::model::FrameModel;
 use crate::server::config::{LogFormat, ServerConfig};
 use crate::server::Server;
@@ -63,6 +64,10 @@ pub struct Args {
     pub max_ws_message_bytes: Option<usize>,
     #[arg(long, env = "SURGSCENE_WS_SEND_QUEUE")]
     pub ws_send_queue: Option<usize>,
+    /// Also play a synthetic surgical sequence, looping, through this server's own `/v1/stream`
+    /// as session `demo` (open the dashboard at `/`).
+    #[arg(long, env = "SURGSCENE_DEMO")]
+    pub demo: bool,
 }
 
 impl Args {
@@ -111,10 +116,46 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let model = load_model(&weights).with_context(|| format!("loading the model from {}", weights.display()))?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async move {
+        let demo_token = if args.demo { first_api_key(&cfg)? } else { None };
         let server = Server::bind(model, cfg).await?;
-        println!("surgscene serving on http://{}", server.local_addr());
-        server.run(shutdown_signal()).await
+        let addr = server.local_addr();
+        println!("surgscene serving on http://{addr}");
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let demo = args.demo.then(|| {
+            println!("demo source: session {0}; dashboard at http://{1}/?session={0}", demo::DEMO_SESSION, loopback(addr));
+            let url = format!("ws://{}/v1/stream", loopback(addr));
+            tokio::spawn(demo::run(demo::DemoConfig::new(url, demo_token), stop_rx))
+        });
+        let result = server
+            .run(async move {
+                shutdown_signal().await;
+                stop_tx.send_replace(true);
+            })
+            .await;
+        if let Some(d) = demo {
+            d.abort();
+        }
+        result
     })
+}
+
+/// Where a local client reaches a server bound to `addr` (a wildcard bind means loopback).
+fn loopback(addr: SocketAddr) -> SocketAddr {
+    match addr.ip() {
+        std::net::IpAddr::V4(ip) if ip.is_unspecified() => SocketAddr::from(([127, 0, 0, 1], addr.port())),
+        std::net::IpAddr::V6(ip) if ip.is_unspecified() => SocketAddr::from((std::net::Ipv6Addr::LOCALHOST, addr.port())),
+        _ => addr,
+    }
+}
+
+/// The demo source authenticates like any client: with the first configured key.
+fn first_api_key(cfg: &ServerConfig) -> anyhow::Result<Option<String>> {
+    if let Some(k) = cfg.api_keys.iter().map(|k| k.trim()).find(|k| !k.is_empty()) {
+        return Ok(Some(k.to_string()));
+    }
+    let Some(path) = &cfg.api_keys_file else { return Ok(None) };
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading API keys file {}", path.display()))?;
+    Ok(text.lines().map(str::trim).find(|l| !l.is_empty() && !l.starts_with('#')).map(String::from))
 }
 
 fn init_logging(format: LogFormat) {

@@ -3,6 +3,7 @@
 
 pub mod auth;
 pub mod config;
+pub mod dashboard;
 pub mod error;
 pub mod frames;
 pub mod health;
@@ -48,6 +49,9 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("post", "/v1/frames"),
     ("get", "/v1/stream"),
     ("get", "/v1/sessions/{id}/watch"),
+    ("get", "/"),
+    ("get", "/dashboard/app.js"),
+    ("get", "/dashboard/style.css"),
 ];
 
 /// Shared by every handler; cheap to clone.
@@ -93,7 +97,11 @@ pub fn router(st: AppState) -> Router {
         .route("/readyz", get(health::readyz))
         .route("/openapi.json", get(health::openapi))
         .route("/v1/stream", get(stream::stream_ws))
-        .route("/v1/sessions/{id}/watch", get(watch::watch_ws));
+        .route("/v1/sessions/{id}/watch", get(watch::watch_ws))
+        // The dashboard's static assets hold no data: served without a key, like /healthz.
+        .route("/", get(dashboard::index))
+        .route("/dashboard/app.js", get(dashboard::app_js))
+        .route("/dashboard/style.css", get(dashboard::style_css));
     let timeout = Duration::from_millis(st.cfg.request_timeout_ms);
     open.merge(protected)
         .fallback(not_found)

@@ -59,7 +59,26 @@ fn encode_preview(rgb: &image::RgbImage, side: u32) -> Result<Bytes, ApiError> {
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 75)
         .encode_image(&small)
         .map_err(|e| ApiError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("preview encoding failed: {e}")))?;
-    Ok(Bytes::from(out))
+    Ok(Bytes::from(with_frame_size_comment(out, w, h)))
+}
+
+/// Marks a preview with the size of the frame it was made from, as a JPEG comment segment
+/// `surgscene-frame WxH`: the report's boxes are in frame pixels, and a watcher (the dashboard)
+/// needs the scale to draw them on the preview. Decoders ignore comments.
+pub fn with_frame_size_comment(jpeg: Vec<u8>, w: u32, h: u32) -> Vec<u8> {
+    let text = format!("surgscene-frame {w}x{h}");
+    // After SOI, and after the JFIF APP0 segment if there is one (JFIF wants it first).
+    let mut at = 2;
+    if jpeg.len() > 6 && jpeg[2] == 0xFF && jpeg[3] == 0xE0 {
+        at = (4 + u16::from_be_bytes([jpeg[4], jpeg[5]]) as usize).min(jpeg.len());
+    }
+    let mut out = Vec::with_capacity(jpeg.len() + text.len() + 4);
+    out.extend_from_slice(&jpeg[..at]);
+    out.extend_from_slice(&[0xFF, 0xFE]);
+    out.extend_from_slice(&((text.len() + 2) as u16).to_be_bytes());
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&jpeg[at..]);
+    out
 }
 
 /// Queue a prepared frame; Err is the immediate answer (overloaded / shutting down).
