@@ -65,7 +65,7 @@ async fn previews_carry_the_size_of_their_frame() {
     let mut watcher = connect(&srv.ws_url("/v1/sessions/s/watch?frames=1")).await.unwrap();
     assert_eq!(next_json(&mut watcher).await["type"], "watching");
     let (mut ws, _) = stream_connect(&srv, json!({"type": "hello", "session": "s"})).await;
-    send_frame(&mut ws, 0, &json!([{"label": "kidney", "box": [0, 0, 999, 499]}]), &jpeg(1000, 500)).await;
+    send_frame(&mut ws, 0, &json!([{"label": "kidney", "box": [0, 0, 999, 499]}, {"label": "suction", "box": [100, 100, 400, 300]}]), &jpeg(1000, 500)).await;
     assert_eq!(next_json(&mut ws).await["type"], "report");
     assert_eq!(next_json(&mut watcher).await["type"], "report");
     let Some(Ok(Message::Binary(preview))) = tokio::time::timeout(Duration::from_secs(10), watcher.next()).await.unwrap() else {

@@ -49,7 +49,7 @@
     lastSeq: null,
     resync: true,
     lastReportAt: 0,
-    arrivals: [],   // [time ms, seq or null]
+    arrivals: [],   // [arrival ms, seq or null, arrival minus end-to-end latency]
     latencies: [],  // timings_ms.total of the last reports
     pending: null,  // the report waiting for its preview
     image: null,
@@ -108,10 +108,13 @@
       const span = (recent[recent.length - 1][0] - recent[0][0]) / 1000;
       if (span > 0.3) {
         fpsOut = (recent.length - 1) / span;
+        // Input rate from seq numbers over the frames' arrival times at the server (report
+        // arrival minus its end-to-end latency), so latency jitter does not skew it.
         const seqs = recent.filter(([, s]) => s !== null);
         if (seqs.length >= 2) {
-          const sspan = (seqs[seqs.length - 1][0] - seqs[0][0]) / 1000;
-          if (sspan > 0.3) fpsIn = (seqs[seqs.length - 1][1] - seqs[0][1]) / sspan;
+          const a = seqs[0], b = seqs[seqs.length - 1];
+          const sspan = (b[2] - a[2]) / 1000;
+          if (sspan > 0.3) fpsIn = (b[1] - a[1]) / sspan;
         }
       }
     } else if (state.received > 0 && now - state.lastReportAt > WINDOW_MS) {
@@ -351,9 +354,9 @@
     }
     state.received += 1;
     state.lastReportAt = now;
-    state.arrivals.push([now, typeof r.seq === 'number' ? r.seq : null]);
-    while (state.arrivals.length && now - state.arrivals[0][0] > WINDOW_MS) state.arrivals.shift();
     const total = r.timings_ms && r.timings_ms.total;
+    state.arrivals.push([now, typeof r.seq === 'number' ? r.seq : null, now - (typeof total === 'number' ? total : 0)]);
+    while (state.arrivals.length && now - state.arrivals[0][0] > WINDOW_MS) state.arrivals.shift();
     if (typeof total === 'number') {
       state.latencies.push(total);
       if (state.latencies.length > LATENCY_WINDOW) state.latencies.shift();
@@ -410,6 +413,8 @@
       if (state.attempt > 0) addTimeline({ event: true, text: 'Reconnected' });
       state.attempt = 0;
       state.failuresBeforeOpen = 0;
+      // It opened without a key: the failures were the server being away, not auth.
+      if (!state.token && state.sessionsApi !== 'unauthorized') $('token-input').hidden = true;
       resetCounters();
     };
     ws.onmessage = (ev) => { if (state.ws === ws) onMessage(ev); };
@@ -514,6 +519,8 @@
       select.append(o);
     }
     select.hidden = sessions.length === 0;
+    // The session's report may appear once the store has recorded it.
+    if (state.session && $('report-link').hidden) checkReport();
     if (!state.session) {
       const live = sessions.find((s) => s.live);
       if (live) watch(live.id);

@@ -49,7 +49,12 @@ pub fn list_frames(dir: &Path, from: Option<BoxesFrom>) -> Result<Vec<FrameFile>
         .collect();
     images.sort();
     if images.is_empty() {
-        return Err(ClientError::Frame(format!("{}: no .png/.jpg frames in this folder", images_dir.display())));
+        // A dataset root holds sequence folders: name one.
+        let hint = match crate::data::endovis::sequence_dirs(&images_dir) {
+            Ok(seqs) if !seqs.is_empty() => format!(" (it holds sequences: pass one, e.g. {})", seqs[0].path.display()),
+            _ => String::new(),
+        };
+        return Err(ClientError::Frame(format!("{}: no .png/.jpg frames in this folder{hint}", images_dir.display())));
     }
     images
         .into_iter()

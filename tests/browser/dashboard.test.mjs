@@ -246,9 +246,15 @@ async function main() {
     const dt = (m1.at - mA.at) / 1000;
     const okRate = (m1.ok - mA.ok) / dt;
     const inRate = (answered - (mA.ok + mA.error + mA.dropped)) / dt;
-    const near = (a, b) => a !== null && Math.abs(a - b) <= Math.max(0.6, 0.35 * b);
-    check('output fps agrees with /metrics processed rate', near(s.fpsOut, okRate), `page ${s.fpsOut?.toFixed(2)}, metrics ${okRate.toFixed(2)}`);
-    check('input fps agrees with /metrics answered rate', near(s.fpsIn, inRate), `page ${s.fpsIn?.toFixed(2)}, metrics ${inRate.toFixed(2)}`);
+    // Both are 5 s windows of counts of a few to a few dozen events; the page's input window is
+    // shifted back by the end-to-end latency (~1 s) and the demo's send rate varies while its
+    // first loop renders (rendering competes with the model for 2 cores): 35 % for output,
+    // 50 % for input, and never above the demo's rate. Counting the wrong thing (reports as
+    // input, ms as s, seq gaps twice) is off by far more.
+    const near = (a, b, tol) => a !== null && Math.abs(a - b) <= Math.max(0.6, tol * b);
+    check('output fps agrees with /metrics processed rate', near(s.fpsOut, okRate, 0.35), `page ${s.fpsOut?.toFixed(2)}, metrics ${okRate.toFixed(2)}`);
+    check('input fps agrees with /metrics answered rate', near(s.fpsIn, inRate, 0.5) && s.fpsIn <= 1.15 * DEMO_FPS,
+      `page ${s.fpsIn?.toFixed(2)}, metrics ${inRate.toFixed(2)}, demo ${DEMO_FPS}`);
 
     mkdirSync(dirname(SCREENSHOT), { recursive: true });
     await page.screenshot({ path: SCREENSHOT });
