@@ -23,6 +23,10 @@ pub struct Args {
     /// Address to listen on (default 127.0.0.1:8080).
     #[arg(long, env = "SURGSCENE_ADDR")]
     pub addr: Option<SocketAddr>,
+    /// Also play a synthetic surgical sequence, looping, through this server's own `/v1/stream`
+    /// as session `demo` (open the dashboard at `/`).
+    #[arg(long, env = "SURGSCENE_DEMO")]
+    pub demo: bool,
     /// Accepted API key (repeat, or comma-separate in the env var).
     #[arg(long = "api-key", env = "SURGSCENE_API_KEY", value_delimiter = ',')]
     pub api_keys: Vec<String>,
@@ -64,10 +68,6 @@ pub struct Args {
     pub max_ws_message_bytes: Option<usize>,
     #[arg(long, env = "SURGSCENE_WS_SEND_QUEUE")]
     pub ws_send_queue: Option<usize>,
-    /// Also play a synthetic surgical sequence, looping, through this server's own `/v1/stream`
-    /// as session `demo` (open the dashboard at `/`).
-    #[arg(long, env = "SURGSCENE_DEMO")]
-    pub demo: bool,
 }
 
 impl Args {

@@ -41,6 +41,9 @@ use error::ApiError;
 /// Every (method, path template) the router serves; `tests/server.rs` checks that
 /// `proto/openapi.json` documents exactly these and that each answers.
 pub const ROUTES: &[(&str, &str)] = &[
+    ("get", "/"),
+    ("get", "/dashboard/app.js"),
+    ("get", "/dashboard/style.css"),
     ("get", "/healthz"),
     ("get", "/readyz"),
     ("get", "/metrics"),
@@ -49,9 +52,6 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("post", "/v1/frames"),
     ("get", "/v1/stream"),
     ("get", "/v1/sessions/{id}/watch"),
-    ("get", "/"),
-    ("get", "/dashboard/app.js"),
-    ("get", "/dashboard/style.css"),
 ];
 
 /// Shared by every handler; cheap to clone.
@@ -93,15 +93,15 @@ pub fn router(st: AppState) -> Router {
         .route_layer(middleware::from_fn_with_state(st.clone(), auth::require_key));
     // The WebSocket routes authenticate themselves (header, `hello` token or `?token=`).
     let open = Router::new()
+        // The dashboard's static assets hold no data: served without a key, like /healthz.
+        .route("/", get(dashboard::index))
+        .route("/dashboard/app.js", get(dashboard::app_js))
+        .route("/dashboard/style.css", get(dashboard::style_css))
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))
         .route("/openapi.json", get(health::openapi))
         .route("/v1/stream", get(stream::stream_ws))
-        .route("/v1/sessions/{id}/watch", get(watch::watch_ws))
-        // The dashboard's static assets hold no data: served without a key, like /healthz.
-        .route("/", get(dashboard::index))
-        .route("/dashboard/app.js", get(dashboard::app_js))
-        .route("/dashboard/style.css", get(dashboard::style_css));
+        .route("/v1/sessions/{id}/watch", get(watch::watch_ws));
     let timeout = Duration::from_millis(st.cfg.request_timeout_ms);
     open.merge(protected)
         .fallback(not_found)
