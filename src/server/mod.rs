@@ -3,6 +3,7 @@
 
 pub mod auth;
 pub mod config;
+pub mod dashboard;
 pub mod error;
 pub mod frames;
 pub mod health;
@@ -40,6 +41,9 @@ use error::ApiError;
 /// Every (method, path template) the router serves; `tests/server.rs` checks that
 /// `proto/openapi.json` documents exactly these and that each answers.
 pub const ROUTES: &[(&str, &str)] = &[
+    ("get", "/"),
+    ("get", "/dashboard/app.js"),
+    ("get", "/dashboard/style.css"),
     ("get", "/healthz"),
     ("get", "/readyz"),
     ("get", "/metrics"),
@@ -89,6 +93,10 @@ pub fn router(st: AppState) -> Router {
         .route_layer(middleware::from_fn_with_state(st.clone(), auth::require_key));
     // The WebSocket routes authenticate themselves (header, `hello` token or `?token=`).
     let open = Router::new()
+        // The dashboard's static assets hold no data: served without a key, like /healthz.
+        .route("/", get(dashboard::index))
+        .route("/dashboard/app.js", get(dashboard::app_js))
+        .route("/dashboard/style.css", get(dashboard::style_css))
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))
         .route("/openapi.json", get(health::openapi))
