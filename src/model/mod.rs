@@ -8,6 +8,7 @@ pub mod error;
 pub mod extractor;
 pub mod graph;
 pub mod init;
+pub mod kernels;
 pub mod mtl;
 pub mod seeded_init;
 pub mod validate;

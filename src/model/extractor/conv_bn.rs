@@ -156,7 +156,25 @@ pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
     x.mean(D::Minus1)?.mean(D::Minus1)
 }
 
+/// The folded inference weights of one unit, for the fast kernels to repack.
+pub struct FoldedWeights<'a> {
+    /// `[Cout, Cin, k, k]`, BN scale included unless there is a CBS kernel.
+    pub conv: &'a Tensor,
+    /// `[Cout, 1, 3, 3]` CBS kernel with the BN scale in it.
+    pub cbs: Option<&'a Tensor>,
+    /// `[Cout]`.
+    pub bias: Tensor,
+    pub stride: usize,
+    pub padding: usize,
+}
+
 impl ConvBn {
+    /// The folded weights, once `fold` has run (None before, or after a change that unfolded).
+    pub fn folded_weights(&self) -> Result<Option<FoldedWeights<'_>>> {
+        let Some(f) = &self.folded else { return Ok(None) };
+        Ok(Some(FoldedWeights { conv: &f.conv, cbs: f.cbs.as_ref(), bias: f.bias.flatten_all()?, stride: self.stride, padding: self.padding }))
+    }
+
     pub fn out_channels(&self) -> usize {
         self.conv.dims()[0]
     }

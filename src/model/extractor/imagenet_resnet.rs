@@ -9,8 +9,8 @@ use super::cifar_resnet::{resnet18_layers, BasicBlock};
 use super::conv_bn::{ConvBn, ConvSpec};
 
 pub struct ImageNetResNet18 {
-    stem: ConvBn,
-    blocks: Vec<BasicBlock>,
+    pub stem: ConvBn,
+    pub blocks: Vec<BasicBlock>,
 }
 
 impl ImageNetResNet18 {

@@ -4,6 +4,7 @@
 
 pub mod cifar_resnet;
 pub mod conv_bn;
+pub mod fast_resnet;
 pub mod im2col;
 pub mod imagenet_resnet;
 pub mod resize;
@@ -15,9 +16,38 @@ use image::RgbImage;
 
 use crate::model::config::{ExtractorConfig, Variant};
 
+/// `fast`: the same net on our NHWC kernels (`model::kernels`), built from the folded
+/// weights by `fold_batchnorm` and used for eval-mode forwards on the CPU.
 pub enum Extractor {
-    Crop { net: cifar_resnet::CifarResNet18, crop_size: usize },
-    Frame { net: imagenet_resnet::ImageNetResNet18, cfg: ExtractorConfig },
+    Crop { net: cifar_resnet::CifarResNet18, crop_size: usize, fast: Option<fast_resnet::FastResNet18> },
+    Frame { net: imagenet_resnet::ImageNetResNet18, cfg: ExtractorConfig, fast: Option<fast_resnet::FastResNet18> },
+}
+
+/// Which convolution code runs the folded (inference) extractor on the CPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvBackend {
+    /// Our NHWC GEMM kernels (the default).
+    Fast,
+    /// candle's conv2d on NCHW tensors: the reference, and the path on other devices.
+    Candle,
+}
+
+impl ConvBackend {
+    /// The environment variable that picks the backend at load time.
+    pub const ENV: &'static str = "SURGSCENE_CONV";
+
+    /// `SURGSCENE_CONV=candle` picks candle's conv2d; unset or `fast` our kernels. Any other
+    /// value is an error so a typo does not silently measure the wrong path.
+    pub fn from_env() -> Result<Self> {
+        match std::env::var(Self::ENV) {
+            Err(_) => Ok(ConvBackend::Fast),
+            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
+                "" | "fast" => Ok(ConvBackend::Fast),
+                "candle" => Ok(ConvBackend::Candle),
+                other => candle_core::bail!("{}={other:?}: expected \"fast\" or \"candle\"", Self::ENV),
+            },
+        }
+    }
 }
 
 /// An image as a `[1, 3, H, W]` f32 tensor in [0, 1] (RGB, no normalisation: SPEC §9.11).
@@ -34,18 +64,21 @@ impl Extractor {
     pub fn new(variant: Variant, cfg: &ExtractorConfig, vb: VarBuilder) -> Result<Self> {
         Ok(match variant {
             Variant::Crop => {
-                Extractor::Crop { net: cifar_resnet::CifarResNet18::new(cfg.base_width, cfg.cbs, vb)?, crop_size: cfg.crop_size }
+                Extractor::Crop { net: cifar_resnet::CifarResNet18::new(cfg.base_width, cfg.cbs, vb)?, crop_size: cfg.crop_size, fast: None }
             }
-            Variant::Frame => Extractor::Frame { net: imagenet_resnet::ImageNetResNet18::new(cfg.base_width, vb)?, cfg: cfg.clone() },
+            Variant::Frame => {
+                Extractor::Frame { net: imagenet_resnet::ImageNetResNet18::new(cfg.base_width, vb)?, cfg: cfg.clone(), fast: None }
+            }
         })
     }
 
-    /// Fold BatchNorm into the convs for inference.
+    /// Fold BatchNorm into the convs for inference, and on the CPU build the fast kernels'
+    /// copy of the folded net unless `SURGSCENE_CONV=candle`.
     pub fn fold_batchnorm(&mut self) -> Result<()> {
         for u in self.units_mut() {
             u.fold()?;
         }
-        Ok(())
+        self.set_conv_backend(ConvBackend::from_env()?)
     }
 
     pub fn unfold_batchnorm(&mut self) {
@@ -54,10 +87,49 @@ impl Extractor {
         }
     }
 
+    /// Mutable access to the conv units; drops the fast copy (it would go stale), which the
+    /// next `fold_batchnorm` rebuilds.
     pub fn units_mut(&mut self) -> Vec<&mut conv_bn::ConvBn> {
         match self {
-            Extractor::Crop { net, .. } => net.units_mut(),
-            Extractor::Frame { net, .. } => net.units_mut(),
+            Extractor::Crop { net, fast, .. } => {
+                *fast = None;
+                net.units_mut()
+            }
+            Extractor::Frame { net, fast, .. } => {
+                *fast = None;
+                net.units_mut()
+            }
+        }
+    }
+
+    /// Switch the eval-mode path. `Fast` needs folded BatchNorm (`fold_batchnorm`) and stays
+    /// on candle for weights that are not on the CPU.
+    pub fn set_conv_backend(&mut self, backend: ConvBackend) -> Result<()> {
+        let on_cpu = |u: &conv_bn::ConvBn| -> Result<bool> {
+            Ok(u.folded_weights()?.map(|f| f.conv.device().is_cpu()).unwrap_or(false))
+        };
+        match self {
+            Extractor::Crop { net, fast, .. } => {
+                *fast = match backend {
+                    ConvBackend::Fast if on_cpu(&net.stem)? => Some(fast_resnet::FastResNet18::from_cifar(net)?),
+                    _ => None,
+                };
+            }
+            Extractor::Frame { net, fast, .. } => {
+                *fast = match backend {
+                    ConvBackend::Fast if on_cpu(&net.stem)? => Some(fast_resnet::FastResNet18::from_imagenet(net)?),
+                    _ => None,
+                };
+            }
+        }
+        Ok(())
+    }
+
+    /// The backend eval-mode forwards use now.
+    pub fn conv_backend(&self) -> ConvBackend {
+        match self {
+            Extractor::Crop { fast: Some(_), .. } | Extractor::Frame { fast: Some(_), .. } => ConvBackend::Fast,
+            _ => ConvBackend::Candle,
         }
     }
 
@@ -91,9 +163,14 @@ impl Extractor {
     /// original frame size (the frame variant maps boxes into the resized input).
     pub fn features(&self, input: &Tensor, boxes: &[[i64; 4]], frame_wh: (u32, u32), train: bool) -> Result<Tensor> {
         match self {
+            Extractor::Crop { fast: Some(f), .. } if !train => f.pooled(input, input.device()),
             Extractor::Crop { net, .. } => net.forward_t(input, train),
-            Extractor::Frame { net, cfg } => {
-                let map = net.forward_t(input, train)?.squeeze(0)?;
+            Extractor::Frame { net, cfg, fast } => {
+                let map = match fast {
+                    Some(f) if !train => f.feature_map(input, input.device())?,
+                    _ => net.forward_t(input, train)?,
+                }
+                .squeeze(0)?;
                 let rois = frame_rois(boxes, frame_wh, cfg.frame_size);
                 roi_align::roi_features(&map, &rois, 1.0 / 32.0, cfg.roi_size, cfg.roi_sampling_ratio)
             }

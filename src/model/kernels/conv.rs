@@ -1,0 +1,244 @@
+//! NHWC f32 convolution as GEMM (the `gemm` crate, AVX-512 kernels picked at run time), with
+//! the epilogue fused per tile and the work split into tiles over output pixels so both
+//! threads stay busy.
+//!
+//! Two ways to feed the GEMM:
+//! - **3×3, stride 1, padding 1 (most of the FLOPs): no im2col at all.** On the padded NHWC
+//!   input, the three taps (dx = 0, 1, 2) of one kernel row dy are 3·Cin *consecutive* floats,
+//!   and stepping one pixel along the flat padded grid moves them by Cin. So for each dy the
+//!   im2col matrix is a strided view of the input itself (row stride Cin, overlapping rows),
+//!   and the conv is three accumulating GEMMs with K = 3·Cin. Computing over the flat grid
+//!   makes the two border columns (and rows between images) junk; written at offset
+//!   `Wp + 1`, exactly those junk values land on the output's border, which is then zeroed,
+//!   and the output is already the padded input of the next conv.
+//! - **Anything else** (7×7/2 stem, 3×3/2, 1×1/2 shortcuts, the 3-channel stem): im2col of one
+//!   tile into a buffer that stays in cache (each tap row is one `copy_from_slice` of k·Cin
+//!   floats), one GEMM, then the epilogue writes into the padded output.
+
+use candle_core::{bail, Result, Tensor};
+use rayon::prelude::*;
+
+use super::epilogue::{apply_in_place, apply_into, Epilogue};
+use super::nhwc::PaddedNhwc;
+
+/// Conv weights repacked for the GEMM: `[k·k·Cin, Cout]` row-major, K ordered (dy, dx, ci) so
+/// that one kernel row matches one contiguous run of the NHWC input.
+#[derive(Clone, Debug)]
+pub struct ConvWeights {
+    w: Vec<f32>,
+    bias: Option<Vec<f32>>,
+    pub cin: usize,
+    pub cout: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+/// Rows of output pixels per tile when there is plenty of work (tile of the im2col view in L2).
+const MAX_TILE_ROWS: usize = 256;
+/// Below this many input channels the implicit path's K = 3·Cin is too short for the GEMM.
+const MIN_IMPLICIT_CIN: usize = 16;
+
+/// A raw pointer that may cross into rayon tasks; each task writes a disjoint set of pixels.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// A method (not field access) so closures capture the whole `Send` wrapper.
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+}
+
+impl ConvWeights {
+    /// From candle's `[Cout, Cin, k, k]` weight and an optional `[Cout]` bias.
+    pub fn from_oihw(weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize) -> Result<Self> {
+        let (cout, cin, k, k2) = weight.dims4()?;
+        if k != k2 {
+            bail!("fast conv: square kernels only, got {k}×{k2}");
+        }
+        if stride == 0 {
+            bail!("fast conv: stride must be ≥ 1");
+        }
+        // [Cout, Cin, ky, kx] → [ky, kx, Cin, Cout].
+        let w = weight.permute((2, 3, 1, 0))?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let bias = match bias {
+            Some(b) => {
+                let v = b.flatten_all()?.to_vec1::<f32>()?;
+                if v.len() != cout {
+                    bail!("fast conv: bias has {} values for {cout} output channels", v.len());
+                }
+                Some(v)
+            }
+            None => None,
+        };
+        Ok(Self { w, bias, cin, cout, k, stride, padding })
+    }
+
+    /// Output size for an `h × w` input.
+    pub fn out_size(&self, h: usize, w: usize) -> Result<(usize, usize)> {
+        let (hp, wp) = (h + 2 * self.padding, w + 2 * self.padding);
+        if hp < self.k || wp < self.k {
+            bail!("fast conv: input {h}×{w} (padding {}) is smaller than the {}×{} kernel", self.padding, self.k, self.k);
+        }
+        Ok(((hp - self.k) / self.stride + 1, (wp - self.k) / self.stride + 1))
+    }
+
+    fn kk(&self) -> usize {
+        self.k * self.k * self.cin
+    }
+
+    fn uses_implicit(&self, x: &PaddedNhwc, out_pad: usize) -> bool {
+        self.k == 3 && self.stride == 1 && self.padding == 1 && x.pad == 1 && out_pad == 1 && self.cin >= MIN_IMPLICIT_CIN
+    }
+
+    /// `act(conv(x) + bias + residual)` into a new map with `out_pad` zero border pixels.
+    pub fn forward(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
+        if x.c != self.cin {
+            bail!("fast conv: input has {} channels, the weights expect {}", x.c, self.cin);
+        }
+        if x.pad < self.padding {
+            bail!("fast conv: input border {} is narrower than the conv padding {}", x.pad, self.padding);
+        }
+        let (oh, ow) = self.out_size(x.h, x.w)?;
+        let mut out = PaddedNhwc::zeros(x.batch, oh, ow, self.cout, out_pad);
+        if let Some(r) = ep.residual {
+            if !r.same_geometry(&out) {
+                bail!(
+                    "fast conv: residual is {}×{}×{}×{} (pad {}), the output {}×{}×{}×{} (pad {})",
+                    r.batch, r.h, r.w, r.c, r.pad, out.batch, out.h, out.w, out.c, out.pad
+                );
+            }
+        }
+        if self.uses_implicit(x, out_pad) {
+            self.forward_implicit(x, ep, &mut out);
+        } else {
+            self.forward_im2col(x, ep, &mut out);
+        }
+        Ok(out)
+    }
+
+    /// Tile size: at most `MAX_TILE_ROWS`, and a whole number of tiles per thread.
+    fn tile_rows(m: usize) -> usize {
+        let threads = rayon::current_num_threads().max(1);
+        let tiles = m.div_ceil(MAX_TILE_ROWS).max(threads).div_ceil(threads) * threads;
+        m.div_ceil(tiles).max(1)
+    }
+
+    fn forward_implicit(&self, x: &PaddedNhwc, ep: Epilogue, out: &mut PaddedNhwc) {
+        let (wp, cin, cout) = (x.wp(), self.cin, self.cout);
+        // Flat padded positions m: the output of m goes to m + wp + 1, its tap row dy starts at
+        // input position m + dy·wp. The last two positions would only be junk and read past
+        // the end, so stop before them.
+        let m_total = x.batch * x.hp() * wp - 2 * wp - 2;
+        let base = (wp + 1) * cout;
+        let tile = Self::tile_rows(m_total);
+        let bias = self.bias.as_deref();
+        let res = ep.residual.map(|r| &r.data[base..base + m_total * cout]);
+        let xin = x.data.as_ptr() as usize;
+        let w = self.w.as_ptr() as usize;
+        out.data[base..base + m_total * cout].par_chunks_mut(tile * cout).enumerate().for_each(|(t, dst)| {
+            let m0 = t * tile;
+            let rows = dst.len() / cout;
+            for dy in 0..3 {
+                // SAFETY: rows m0..m0+rows read input positions up to
+                // m_total - 1 + 2·wp + 2 = batch·hp·wp - 1 (in bounds); the weight rows
+                // dy·3·cin.. are in `w`; `dst` is this task's own slice.
+                unsafe {
+                    gemm::gemm(
+                        rows,
+                        cout,
+                        3 * cin,
+                        dst.as_mut_ptr(),
+                        1,
+                        cout as isize,
+                        dy > 0,
+                        (xin as *const f32).add((m0 + dy * wp) * cin),
+                        1,
+                        cin as isize,
+                        (w as *const f32).add(dy * 3 * cin * cout),
+                        1,
+                        cout as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            }
+            apply_in_place(dst, cout, bias, res.map(|r| &r[m0 * cout..(m0 + rows) * cout]), ep.relu);
+        });
+        out.zero_border();
+    }
+
+    fn forward_im2col(&self, x: &PaddedNhwc, ep: Epilogue, out: &mut PaddedNhwc) {
+        let (oh, ow, cout, cin, k, s) = (out.h, out.w, self.cout, self.cin, self.k, self.stride);
+        let kk = self.kk();
+        let m_total = x.batch * oh * ow;
+        let tile = Self::tile_rows(m_total);
+        let off = x.pad - self.padding;
+        let run = k * cin;
+        let bias = self.bias.as_deref();
+        let (ohp, owp, op) = (out.hp(), out.wp(), out.pad);
+        let dst = SendPtr(out.data.as_mut_ptr());
+        let n_tiles = m_total.div_ceil(tile);
+        (0..n_tiles).into_par_iter().for_each_init(
+            || (Vec::<f32>::new(), Vec::<f32>::new()),
+            |(cols, acc), t| {
+                let m0 = t * tile;
+                let rows = tile.min(m_total - m0);
+                cols.resize(rows * kk, 0.0);
+                acc.resize(rows * cout, 0.0);
+                for r in 0..rows {
+                    let m = m0 + r;
+                    let (b, oy, ox) = (m / (oh * ow), (m / ow) % oh, m % ow);
+                    for dy in 0..k {
+                        let src = x.offset(b, oy * s + dy + off, ox * s + off);
+                        cols[r * kk + dy * run..r * kk + (dy + 1) * run].copy_from_slice(&x.data[src..src + run]);
+                    }
+                }
+                // SAFETY: `cols` is rows × kk, `acc` rows × cout, `w` kk × cout, all row-major.
+                unsafe {
+                    gemm::gemm(
+                        rows,
+                        cout,
+                        kk,
+                        acc.as_mut_ptr(),
+                        1,
+                        cout as isize,
+                        false,
+                        cols.as_ptr(),
+                        1,
+                        kk as isize,
+                        self.w.as_ptr(),
+                        1,
+                        cout as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                // Output rows are contiguous runs of pixels in the padded output: write run by run.
+                let mut r = 0;
+                while r < rows {
+                    let m = m0 + r;
+                    let (b, oy, ox) = (m / (oh * ow), (m / ow) % oh, m % ow);
+                    let len = (ow - ox).min(rows - r);
+                    let o = ((b * ohp + oy + op) * owp + ox + op) * cout;
+                    // SAFETY: pixels (b, oy, ox..ox+len) belong to this tile only.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(dst.at(o), len * cout) };
+                    let res = ep.residual.map(|rm| &rm.data[o..o + len * cout]);
+                    apply_into(dst, &acc[r * cout..(r + len) * cout], bias, res, ep.relu);
+                    r += len;
+                }
+            },
+        );
+    }
+}

@@ -1,0 +1,17 @@
+//! Inference-only CPU kernels for the extractor (issue #8): NHWC f32 convolution as GEMM with
+//! the bias (folded BN), residual add and ReLU fused per tile, the CBS depthwise kernel, and
+//! the two poolings. Activations stay in one padded NHWC layout from the first conv to the
+//! last, so no stage copies or re-pads its input. Checked against candle's conv2d in
+//! `tests/fast_kernels.rs`; training keeps the candle path (it needs autograd).
+
+pub mod conv;
+pub mod depthwise;
+pub mod epilogue;
+pub mod nhwc;
+pub mod pool;
+pub mod simd;
+
+pub use conv::ConvWeights;
+pub use depthwise::DepthwiseWeights;
+pub use epilogue::Epilogue;
+pub use nhwc::PaddedNhwc;

@@ -1,0 +1,223 @@
+//! The fast NHWC inference kernels (`model::kernels`) against candle's own ops, kernel by
+//! kernel (random shapes: stride 2, padding, odd sizes, batch > 1) and as whole extractors
+//! (fast vs candle, both variants): all within 1e-4 relative to the largest reference value.
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use surgscene::model::config::{ModelConfig, Variant};
+use surgscene::model::extractor::conv_bn::depthwise3x3;
+use surgscene::model::extractor::ConvBackend;
+use surgscene::model::init::init_model;
+use surgscene::model::kernels::{pool, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+
+const TOL: f32 = 1e-4;
+
+fn cpu() -> Device {
+    Device::Cpu
+}
+
+fn rand(shape: &[usize]) -> Tensor {
+    Tensor::randn(0f32, 1f32, shape, &cpu()).unwrap()
+}
+
+/// max |a − b| / max |b|.
+fn rel_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+    a.iter().zip(&b).map(|(x, y)| (x - y).abs() / scale).fold(0f32, f32::max)
+}
+
+fn relu_if(t: Tensor, relu: bool) -> Tensor {
+    if relu {
+        t.relu().unwrap()
+    } else {
+        t
+    }
+}
+
+struct Case {
+    batch: usize,
+    cin: usize,
+    cout: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+#[test]
+fn conv_matches_candle_conv2d_with_fused_epilogue() {
+    let cases = [
+        // 3×3/1 with ≥ 16 channels: the implicit (no-im2col) path, batch 2, odd sizes.
+        Case { batch: 2, cin: 16, cout: 24, h: 9, w: 11, k: 3, stride: 1, pad: 1 },
+        Case { batch: 1, cin: 32, cout: 16, h: 7, w: 5, k: 3, stride: 1, pad: 1 },
+        Case { batch: 3, cin: 64, cout: 64, h: 14, w: 13, k: 3, stride: 1, pad: 1 },
+        // im2col path: 3×3/2, 1×1/2 shortcut, 7×7/2 stem, 3-channel 3×3/1 stem, no padding.
+        Case { batch: 2, cin: 16, cout: 32, h: 9, w: 11, k: 3, stride: 2, pad: 1 },
+        Case { batch: 1, cin: 16, cout: 32, h: 10, w: 7, k: 1, stride: 2, pad: 0 },
+        Case { batch: 2, cin: 3, cout: 16, h: 13, w: 17, k: 7, stride: 2, pad: 3 },
+        Case { batch: 3, cin: 3, cout: 8, h: 10, w: 9, k: 3, stride: 1, pad: 1 },
+        Case { batch: 1, cin: 8, cout: 8, h: 6, w: 8, k: 3, stride: 1, pad: 0 },
+    ];
+    for (i, c) in cases.iter().enumerate() {
+        let x = rand(&[c.batch, c.cin, c.h, c.w]);
+        let wt = rand(&[c.cout, c.cin, c.k, c.k]);
+        let bias = rand(&[c.cout]);
+        let conv = x.conv2d(&wt, c.pad, c.stride, 1, 1).unwrap();
+        let (_, _, oh, ow) = conv.dims4().unwrap();
+        let res = rand(&[c.batch, c.cout, oh, ow]);
+        // Input border wider than the padding (as the shortcut sees it), and several output borders.
+        let in_pad = c.pad.max(1);
+        let xin = PaddedNhwc::from_nchw(&x, in_pad).unwrap();
+        let fast = ConvWeights::from_oihw(&wt, Some(&bias), c.stride, c.pad).unwrap();
+        for (relu, with_res, out_pad) in [(false, false, 1), (true, true, 1), (true, false, 0), (false, true, 2)] {
+            let resp = PaddedNhwc::from_nchw(&res, out_pad).unwrap();
+            let ep = Epilogue { residual: with_res.then_some(&resp), relu };
+            let got = fast.forward(&xin, ep, out_pad).unwrap();
+            assert_eq!((got.h, got.w, got.c, got.pad), (oh, ow, c.cout, out_pad));
+            let mut want = conv.broadcast_add(&bias.reshape((1, c.cout, 1, 1)).unwrap()).unwrap();
+            if with_res {
+                want = (want + &res).unwrap();
+            }
+            let want = relu_if(want, relu);
+            let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
+            assert!(d <= TOL, "case {i} (relu {relu}, residual {with_res}, out_pad {out_pad}): rel diff {d}");
+            // The border stays zero: the next conv reads it as its padding.
+            let mut sum_valid = 0f32;
+            for b in 0..c.batch {
+                for y in 0..oh {
+                    let o = got.offset(b, y + out_pad, out_pad);
+                    sum_valid += got.data[o..o + ow * c.cout].iter().map(|v| v.abs()).sum::<f32>();
+                }
+            }
+            let total: f32 = got.data.iter().map(|v| v.abs()).sum();
+            assert_eq!(total, sum_valid, "case {i}: non-zero border");
+        }
+    }
+}
+
+#[test]
+fn conv_without_bias_and_shape_errors() {
+    let x = rand(&[1, 16, 6, 6]);
+    let wt = rand(&[8, 16, 3, 3]);
+    let fast = ConvWeights::from_oihw(&wt, None, 1, 1).unwrap();
+    let got = fast.forward(&PaddedNhwc::from_nchw(&x, 1).unwrap(), Epilogue::default(), 1).unwrap();
+    let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &x.conv2d(&wt, 1, 1, 1, 1).unwrap());
+    assert!(d <= TOL, "no bias: {d}");
+    // Wrong channel count, too narrow a border, mismatched residual: errors that say so.
+    let e = fast.forward(&PaddedNhwc::zeros(1, 6, 6, 8, 1), Epilogue::default(), 1).unwrap_err().to_string();
+    assert!(e.contains("channels"), "{e}");
+    let e = fast.forward(&PaddedNhwc::zeros(1, 6, 6, 16, 0), Epilogue::default(), 1).unwrap_err().to_string();
+    assert!(e.contains("border"), "{e}");
+    let bad = PaddedNhwc::zeros(1, 5, 6, 8, 1);
+    let e = fast
+        .forward(&PaddedNhwc::zeros(1, 6, 6, 16, 1), Epilogue { residual: Some(&bad), relu: false }, 1)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("residual"), "{e}");
+}
+
+#[test]
+fn depthwise_matches_the_candle_cbs_kernel() {
+    for (b, c, h, w) in [(2, 16, 7, 9), (1, 3, 5, 4), (3, 64, 12, 11)] {
+        let x = rand(&[b, c, h, w]);
+        let k = rand(&[c, 1, 3, 3]);
+        let bias = rand(&[c]);
+        let res = rand(&[b, c, h, w]);
+        let dw = DepthwiseWeights::from_kernel(&k, &bias).unwrap();
+        let base = depthwise3x3(&x, &k).unwrap().broadcast_add(&bias.reshape((1, c, 1, 1)).unwrap()).unwrap();
+        let resp = PaddedNhwc::from_nchw(&res, 1).unwrap();
+        let got = dw.forward(&PaddedNhwc::from_nchw(&x, 1).unwrap(), Epilogue { residual: Some(&resp), relu: true }, 1).unwrap();
+        let want = (base + &res).unwrap().relu().unwrap();
+        let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
+        assert!(d <= TOL, "depthwise {b}×{c}×{h}×{w}: {d}");
+    }
+}
+
+#[test]
+fn pools_match_candle() {
+    for (b, c, h, w) in [(2, 8, 9, 11), (1, 16, 8, 10), (1, 3, 5, 4)] {
+        let x = rand(&[b, c, h, w]).relu().unwrap();
+        let p = PaddedNhwc::from_nchw(&x, 1).unwrap();
+        let got = pool::max_pool_3x3_s2(&p, 1).unwrap().to_nchw(&cpu()).unwrap();
+        let want = x.pad_with_zeros(2, 1, 1).unwrap().pad_with_zeros(3, 1, 1).unwrap().max_pool2d_with_stride(3, 2).unwrap();
+        assert_eq!(rel_diff(&got, &want), 0.0, "max-pool {b}×{c}×{h}×{w}");
+        let got = pool::global_avg_pool(&p, &cpu()).unwrap();
+        let want = x.mean((2, 3)).unwrap();
+        assert!(rel_diff(&got, &want) <= 1e-6, "avg-pool {b}×{c}×{h}×{w}");
+    }
+}
+
+/// Non-trivial BN statistics so the folded bias and scale matter.
+fn perturb_batchnorm(varmap: &VarMap) {
+    let data = varmap.data().lock().unwrap();
+    for (i, (name, var)) in data.iter().enumerate() {
+        let n = var.as_tensor().elem_count();
+        let vals: Vec<f32> = (0..n).map(|k| (((k * 7 + i * 13) % 17) as f32) / 17.0).collect();
+        let t = Tensor::from_vec(vals, n, &cpu()).unwrap();
+        let new = if name.ends_with("running_var") {
+            (t + 0.5).unwrap()
+        } else if name.ends_with("running_mean") {
+            (t - 0.5).unwrap()
+        } else if name.contains(".bn") || name.contains("shortcut.1") || name.contains("downsample.1") {
+            if name.ends_with("weight") {
+                (t + 0.5).unwrap()
+            } else {
+                (t - 0.3).unwrap()
+            }
+        } else {
+            continue;
+        };
+        var.set(&new.reshape(var.as_tensor().shape()).unwrap()).unwrap();
+    }
+}
+
+fn frame(w: u32, h: u32) -> image::RgbImage {
+    image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, ((x * y + 7) % 256) as u8]))
+}
+
+#[test]
+fn fast_extractor_matches_candle_for_both_variants() {
+    let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
+    // Base width 8 (tiny) keeps layer1 on the im2col path; 16 puts every 3×3/1 conv on the
+    // implicit one.
+    for (variant, base) in [(Variant::Crop, 8), (Variant::Frame, 8), (Variant::Crop, 16), (Variant::Frame, 16)] {
+        let mut cfg = ModelConfig::tiny(variant, vocab.clone());
+        cfg.extractor.base_width = base;
+        if variant == Variant::Crop {
+            cfg.extractor.crop_size = 40;
+        }
+        let (mut model, varmap) = init_model(cfg, 5, None, &cpu()).unwrap();
+        perturb_batchnorm(&varmap);
+        model.extractor.fold_batchnorm().unwrap();
+        assert_eq!(model.extractor.conv_backend(), ConvBackend::Fast, "fast is the default after folding");
+        let img = frame(160, 128);
+        let boxes = [[0i64, 0, 159, 127], [10, 12, 60, 90], [70, 20, 150, 110]];
+        let input = model.extractor.preprocess(&img, &boxes, &cpu()).unwrap();
+        let fast = model.extractor.features(&input, &boxes, (160, 128), false).unwrap();
+        model.extractor.set_conv_backend(ConvBackend::Candle).unwrap();
+        assert_eq!(model.extractor.conv_backend(), ConvBackend::Candle);
+        let plain = model.extractor.features(&input, &boxes, (160, 128), false).unwrap();
+        assert_eq!(fast.dims(), [3, 8 * base]);
+        let d = rel_diff(&fast, &plain);
+        assert!(d <= TOL, "{variant:?} base {base}: fast vs candle {d}");
+        // Train mode never takes the fast path (it needs autograd): same as before switching back.
+        model.extractor.set_conv_backend(ConvBackend::Fast).unwrap();
+        let t1 = model.extractor.features(&input, &boxes, (160, 128), true).unwrap();
+        assert!(rel_diff(&t1, &plain) > 1e-3, "{variant:?}: train mode uses batch statistics");
+    }
+}
+
+#[test]
+fn fast_backend_needs_folded_weights() {
+    let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
+    let (mut model, _) = init_model(ModelConfig::tiny(Variant::Frame, vocab), 1, None, &cpu()).unwrap();
+    let e = model.extractor.set_conv_backend(ConvBackend::Fast).unwrap_err().to_string();
+    assert!(e.contains("fold"), "{e}");
+    model.extractor.fold_batchnorm().unwrap();
+    model.extractor.unfold_batchnorm();
+    assert_eq!(model.extractor.conv_backend(), ConvBackend::Candle, "unfolding drops the fast copy");
+}
