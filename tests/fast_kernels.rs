@@ -37,6 +37,23 @@ fn relu_if(t: Tensor, relu: bool) -> Tensor {
     }
 }
 
+/// Largest |value| on the border of a padded map.
+fn border_max(p: &PaddedNhwc) -> f32 {
+    let mut m = 0f32;
+    for b in 0..p.batch {
+        for y in 0..p.hp() {
+            for x in 0..p.wp() {
+                let inside = (p.pad..p.pad + p.h).contains(&y) && (p.pad..p.pad + p.w).contains(&x);
+                if !inside {
+                    let o = p.offset(b, y, x);
+                    m = p.data[o..o + p.c].iter().fold(m, |m, v| m.max(v.abs()));
+                }
+            }
+        }
+    }
+    m
+}
+
 struct Case {
     batch: usize,
     cin: usize,
@@ -86,15 +103,7 @@ fn conv_matches_candle_conv2d_with_fused_epilogue() {
             let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
             assert!(d <= TOL, "case {i} (relu {relu}, residual {with_res}, out_pad {out_pad}): rel diff {d}");
             // The border stays zero: the next conv reads it as its padding.
-            let mut sum_valid = 0f32;
-            for b in 0..c.batch {
-                for y in 0..oh {
-                    let o = got.offset(b, y + out_pad, out_pad);
-                    sum_valid += got.data[o..o + ow * c.cout].iter().map(|v| v.abs()).sum::<f32>();
-                }
-            }
-            let total: f32 = got.data.iter().map(|v| v.abs()).sum();
-            assert_eq!(total, sum_valid, "case {i}: non-zero border");
+            assert_eq!(border_max(&got), 0.0, "case {i}: non-zero border");
         }
     }
 }
@@ -131,6 +140,7 @@ fn depthwise_matches_the_candle_cbs_kernel() {
         let base = depthwise3x3(&x, &k).unwrap().broadcast_add(&bias.reshape((1, c, 1, 1)).unwrap()).unwrap();
         let resp = PaddedNhwc::from_nchw(&res, 1).unwrap();
         let got = dw.forward(&PaddedNhwc::from_nchw(&x, 1).unwrap(), Epilogue { residual: Some(&resp), relu: true }, 1).unwrap();
+        assert_eq!(border_max(&got), 0.0, "depthwise border");
         let want = (base + &res).unwrap().relu().unwrap();
         let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
         assert!(d <= TOL, "depthwise {b}×{c}×{h}×{w}: {d}");

@@ -106,7 +106,10 @@ impl Extractor {
     /// on candle for weights that are not on the CPU.
     pub fn set_conv_backend(&mut self, backend: ConvBackend) -> Result<()> {
         let on_cpu = |u: &conv_bn::ConvBn| -> Result<bool> {
-            Ok(u.folded_weights()?.map(|f| f.conv.device().is_cpu()).unwrap_or(false))
+            match u.folded_weights()? {
+                Some(f) => Ok(f.conv.device().is_cpu()),
+                None => candle_core::bail!("the fast conv backend runs the folded net: call fold_batchnorm first"),
+            }
         };
         match self {
             Extractor::Crop { net, fast, .. } => {
