@@ -27,13 +27,33 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
+/// GFLOP/s of one plain 1024³ f32 GEMM per thread (the `gemm` crate, same kernels as the
+/// convs), run in the same rounds: on a shared machine it says what the cores deliver now.
+fn gemm_gflops(threads: usize) -> f64 {
+    let n = 1024;
+    let (a, b) = (vec![1.0f32; n * n], vec![0.5f32; n * n]);
+    let mut c = vec![0f32; n * n];
+    let t = Instant::now();
+    // SAFETY: three n × n row-major buffers.
+    unsafe {
+        gemm::gemm(
+            n, n, n, c.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), 1, n as isize, b.as_ptr(), 1, n as isize,
+            0.0, 1.0, false, false, false, gemm::Parallelism::Rayon(threads),
+        );
+    }
+    2.0 * (n * n * n) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
 fn main() -> anyhow::Result<()> {
     let rounds: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(5);
     let threads = rayon::current_num_threads();
     let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
     println!("threads {threads}, rounds {rounds}");
-    println!("| case | threads | candle ms | fast ms | speed-up | fast GFLOP/s | % of {:.0} GFLOP/s peak | max rel diff |", 176.0 * threads as f64);
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|");
+    println!(
+        "| case | threads | candle ms | fast ms | speed-up | fast GFLOP/s | % of {:.0} GFLOP/s peak | plain GEMM GFLOP/s now | fast / GEMM | max rel diff |",
+        176.0 * threads as f64
+    );
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for variant in [Variant::Frame, Variant::Crop] {
         let (mut model, _) = init_model(ModelConfig::paper(variant, vocab.clone()), 7, None, &Device::Cpu)?;
         model.extractor.fold_batchnorm()?;
@@ -43,8 +63,10 @@ fn main() -> anyhow::Result<()> {
         let boxes = [[100i64, 80, 600, 500]];
         let input = model.extractor.preprocess(&img, &boxes, &Device::Cpu)?;
         let mut times = [vec![], vec![]];
+        let mut gemm_now = vec![];
         let mut outs = [None, None];
         for r in 0..=rounds {
+            gemm_now.push(gemm_gflops(threads));
             for (i, backend) in [ConvBackend::Candle, ConvBackend::Fast].into_iter().enumerate() {
                 model.extractor.set_conv_backend(backend)?;
                 let t = Instant::now();
@@ -61,14 +83,16 @@ fn main() -> anyhow::Result<()> {
         let diff = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()? / scale;
         let (c, f) = (median(&mut times[0]), median(&mut times[1]));
         let gf = gflop(variant) / (f / 1e3);
+        let g = median(&mut gemm_now);
         let name = match variant {
             Variant::Crop => "crop 224² (paper CIFAR ResNet18 + CBS)",
             Variant::Frame => "frame 640×512 (ImageNet ResNet18 trunk)",
         };
         println!(
-            "| {name} | {threads} | {c:.1} | {f:.1} | {:.2}× | {gf:.0} | {:.0}% | {diff:.1e} |",
+            "| {name} | {threads} | {c:.1} | {f:.1} | {:.2}× | {gf:.0} | {:.0}% | {g:.0} | {:.0}% | {diff:.1e} |",
             c / f,
-            100.0 * gf / (176.0 * threads as f64)
+            100.0 * gf / (176.0 * threads as f64),
+            100.0 * gf / g
         );
     }
     Ok(())
