@@ -52,7 +52,31 @@ log "caption (few-shot TD)"
     --val-data td-test --max-val-frames 24 --epochs 4 --batch 16 --lr 2e-4 --feature-bn eval --seed 1 \
     --out cap2-td --quiet
 
-# 7. Held-out scores beside the majority-class / most-frequent-caption baselines.
-$S eval --weights cap2-td/model --data sd-test --split all --baseline-split all --baseline-data sd-train > eval-sd-test.json
-$S eval --weights cap2-td/model --data td-test --split all --baseline-split all --baseline-data td-train > eval-td-test.json
-log "done: the model is cap2-td/model"
+# 7. More diverse source-domain data (many short sequences), separate validation sets for
+#    checkpoint selection, and larger held-out test sets (other seeds; never trained or selected on).
+[ -d sd-mtl ]     || $S synth --out sd-mtl     --domain source --sequences 160 --frames 3 --seed 31
+[ -d sd-val ]     || $S synth --out sd-val     --domain source --sequences 24  --frames 2 --seed 32
+[ -d sd-heldout ] || $S synth --out sd-heldout --domain source --sequences 48  --frames 3 --seed 33
+[ -d td-val ]     || $S synth --out td-val     --domain target --sequences 12  --frames 2 --seed 34
+[ -d td-heldout ] || $S synth --out td-heldout --domain target --sequences 36  --frames 2 --seed 35
+
+# 8. Graph head retrained from scratch on the wider SD data (D1), then D2 on TD with 96 replayed
+#    SD frames per epoch distilled from D1.
+log "graph v2"
+[ -d graph3/model ] || $S train graph --weights cap2-td/model --fresh --data sd-mtl --split all --mix-data sd-train --mix-split all \
+    --val-split all --val-data sd-val --target-data td-train --target-split all --stages d1,d2 --epochs-d1 10 --epochs-d2 5 \
+    --lr 1e-3 --replay 96 --batch 16 --feature-bn eval --seed 1 --out graph3 --quiet
+
+# 9. Caption head: TD few-shot frames mixed with the SD data, continuing from step 6's head, so
+#    it keeps the target domain and recovers the source domain it forgot in step 6. Best caption
+#    = max CIDEr on sd-val. The final model is cap3/caption/best_caption.
+log "caption v2 (TD + SD mix)"
+[ -d cap3/model ] || $S train caption --weights graph3/model --data td-train --split all --mix-data sd-mtl --mix-split all \
+    --val-split all --val-data sd-val --epochs 5 --batch 16 --lr 2e-4 --feature-bn eval --seed 1 --out cap3 --quiet
+
+# 10. Held-out scores beside the majority-class / most-frequent-caption baselines.
+M=cap3/caption/best_caption
+for d in sd-heldout td-heldout sd-test td-test; do
+  $S eval --weights $M --data $d --split all --baseline-split all --baseline-data ${d%%-*}-train > eval-$d.json
+done
+log "done: the model is $M"
