@@ -14,5 +14,6 @@ pub mod labels;
 pub mod model;
 pub mod protocol;
 pub mod server;
+pub mod session;
 pub mod train;
 pub mod weights;
