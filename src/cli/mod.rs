@@ -7,6 +7,7 @@ pub mod data;
 pub mod eval;
 pub mod infer;
 pub mod init;
+pub mod report;
 pub mod score;
 pub mod serve;
 pub mod synth;
@@ -39,6 +40,8 @@ pub enum Command {
     Eval(eval::Args),
     /// Compute caption or interaction metrics from JSON files (SPEC §8).
     Score(score::Args),
+    /// Print a session's postoperative report from a server's --data-dir, offline.
+    Report(report::Args),
 }
 
 /// Run a parsed command line.
@@ -53,5 +56,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Score(a) => score::run(a),
+        Command::Report(a) => report::run(a),
     }
 }

@@ -63,6 +63,15 @@ pub struct Args {
     pub max_ws_message_bytes: Option<usize>,
     #[arg(long, env = "SURGSCENE_WS_SEND_QUEUE")]
     pub ws_send_queue: Option<usize>,
+    /// Directory of the session log (`sessions.sqlite3`, created if missing): every answered
+    /// frame of a named session is stored there (no pixels) for `/v1/sessions/{id}/report` and
+    /// `surgscene report`. Without it sessions live in memory and are lost when the server stops.
+    #[arg(long, env = "SURGSCENE_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// Delete sessions whose latest frame is older than this many days (at start-up, then
+    /// hourly). Default: keep sessions until `DELETE /v1/sessions/{id}`.
+    #[arg(long, env = "SURGSCENE_RETAIN_DAYS", value_parser = clap::value_parser!(u32).range(1..))]
+    pub retain_days: Option<u32>,
 }
 
 impl Args {
@@ -90,6 +99,12 @@ impl Args {
         }
         if self.api_keys_file.is_some() {
             c.api_keys_file = self.api_keys_file.clone();
+        }
+        if self.data_dir.is_some() {
+            c.data_dir = self.data_dir.clone();
+        }
+        if self.retain_days.is_some() {
+            c.retain_days = self.retain_days;
         }
         c.insecure_no_auth |= self.insecure_no_auth;
         Ok(c)

@@ -50,6 +50,12 @@ pub struct ServerConfig {
     pub hello_timeout_ms: u64,
     /// On shutdown, how long open streams get to finish their queued frames.
     pub shutdown_grace_ms: u64,
+    /// Where the session log lives (`sessions.sqlite3`, created if missing). None: in memory,
+    /// so session reports work while the server runs and are gone when it stops.
+    pub data_dir: Option<PathBuf>,
+    /// Delete sessions whose latest frame is older than this many days (at start-up and
+    /// hourly). None: keep them until deleted.
+    pub retain_days: Option<u32>,
     pub limits: Limits,
 }
 
@@ -71,6 +77,8 @@ impl Default for ServerConfig {
             ping_interval_ms: 15_000,
             hello_timeout_ms: 10_000,
             shutdown_grace_ms: 10_000,
+            data_dir: None,
+            retain_days: None,
             limits: Limits::default(),
         }
     }

@@ -1,6 +1,8 @@
 //! `POST /v1/frames`: one frame per request, as `multipart/form-data` (parts `image`, `boxes`,
-//! optional `session`, `seq`; what `curl -F image=@frame.png -F boxes=@boxes.json` sends) or
-//! as `application/json` `{"image": "<base64>", "boxes": […], "session", "seq"}`.
+//! optional `session`, `seq`, `time_ms`; what `curl -F image=@frame.png -F boxes=@boxes.json`
+//! sends) or as `application/json` `{"image": "<base64>", "boxes": […], "session", "seq", "time_ms"}`.
+//! A frame with a `session` is stored in the session log before it is answered; one without
+//! is not stored.
 
 use std::time::Instant;
 
@@ -13,7 +15,7 @@ use serde::Deserialize;
 
 use super::error::ApiError;
 use super::messages::ServerMessage;
-use super::pipeline::{self, Answer, Stamp};
+use super::pipeline::{self, Answer, Origin, Stamp};
 use super::watch::WatchEvent;
 use super::AppState;
 use crate::protocol::{BoxInput, Report};
@@ -23,6 +25,7 @@ struct FrameRequest {
     boxes: Vec<BoxInput>,
     session: Option<String>,
     seq: Option<i64>,
+    time_ms: Option<f64>,
 }
 
 #[derive(Deserialize)]
@@ -34,6 +37,8 @@ struct JsonFrame {
     session: Option<String>,
     #[serde(default)]
     seq: Option<i64>,
+    #[serde(default)]
+    time_ms: Option<f64>,
 }
 
 pub async fn post_frame(State(st): State<AppState>, req: Request) -> Result<Json<Report>, ApiError> {
@@ -51,19 +56,29 @@ pub async fn post_frame(State(st): State<AppState>, req: Request) -> Result<Json
             format!("Content-Type {content_type:?}: send multipart/form-data or application/json"),
         ));
     };
+    let origin = Origin::new(frame.session.clone(), frame.seq, received, frame.time_ms);
     let preview = frame.session.as_deref().filter(|s| st.sessions.wants_frames(s)).map(|_| st.cfg.limits.watch_frame_side);
-    let prepared = pipeline::prepare(&st, frame.image, frame.boxes, preview).await.inspect_err(|_| st.metrics.count_dropped("invalid"))?;
-    let rx = pipeline::submit(&st, prepared.input, None).map_err(|a| {
-        let Answer::Dropped(reason) = a else { unreachable!("submit only drops") };
-        st.metrics.count_dropped(reason);
-        if reason == "overloaded" {
-            ApiError::overloaded()
-        } else {
-            ApiError::shutting_down()
+    let prepared = match pipeline::prepare(&st, frame.image, frame.boxes, preview).await {
+        Ok(p) => p,
+        Err(e) => {
+            st.metrics.count_dropped("invalid");
+            origin.persist_error(&st, &e).await;
+            return Err(e);
         }
-    })?;
+    };
+    let rx = match pipeline::submit(&st, prepared.input, None) {
+        Ok(rx) => rx,
+        Err(a) => {
+            let Answer::Dropped(reason) = a else { unreachable!("submit only drops") };
+            st.metrics.count_dropped(reason);
+            origin.persist_dropped(&st, reason).await;
+            return Err(if reason == "overloaded" { ApiError::overloaded() } else { ApiError::shutting_down() });
+        }
+    };
     let stamp = Stamp { received, decode_ms: prepared.decode_ms, session: frame.session.clone(), seq: frame.seq };
-    match pipeline::await_outcome(&st, rx, stamp).await {
+    let mut answer = pipeline::await_outcome(&st, rx, stamp).await;
+    origin.persist_answer(&st, &mut answer).await;
+    match answer {
         Answer::Report(report) => {
             if let Some(s) = &frame.session {
                 let text = ServerMessage::Report(&report).to_text();
@@ -77,7 +92,7 @@ pub async fn post_frame(State(st): State<AppState>, req: Request) -> Result<Json
 }
 
 async fn read_multipart(mut mp: Multipart) -> Result<FrameRequest, ApiError> {
-    let (mut image, mut boxes, mut session, mut seq) = (None, None, None, None);
+    let (mut image, mut boxes, mut session, mut seq, mut time_ms) = (None, None, None, None, None);
     let part_error = |e: axum::extract::multipart::MultipartError| {
         let status = e.status();
         let code = if status == StatusCode::PAYLOAD_TOO_LARGE { "payload_too_large" } else { "invalid_multipart" };
@@ -98,16 +113,26 @@ async fn read_multipart(mut mp: Multipart) -> Result<FrameRequest, ApiError> {
                         .map_err(|e| ApiError::bad_request("invalid_field", format!("seq {text:?}: {e}")).field("seq"))?,
                 );
             }
+            "time_ms" => {
+                let text = utf8(&data, "time_ms")?;
+                let t = text
+                    .trim()
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|t| t.is_finite())
+                    .ok_or_else(|| ApiError::bad_request("invalid_field", format!("time_ms {text:?} is not a finite number")).field("time_ms"))?;
+                time_ms = Some(t);
+            }
             other => {
                 return Err(ApiError::bad_request(
                     "unknown_field",
-                    format!("unexpected part {other:?} (expected image, boxes, session, seq)"),
+                    format!("unexpected part {other:?} (expected image, boxes, session, seq, time_ms)"),
                 )
                 .field(other))
             }
         }
     }
-    Ok(FrameRequest { image: image.ok_or_else(|| missing("image"))?, boxes: boxes.ok_or_else(|| missing("boxes"))?, session, seq })
+    Ok(FrameRequest { image: image.ok_or_else(|| missing("image"))?, boxes: boxes.ok_or_else(|| missing("boxes"))?, session, seq, time_ms })
 }
 
 async fn read_json(req: Request, limit: usize) -> Result<FrameRequest, ApiError> {
@@ -131,7 +156,7 @@ async fn read_json(req: Request, limit: usize) -> Result<FrameRequest, ApiError>
     let image = base64::engine::general_purpose::STANDARD
         .decode(f.image.as_bytes())
         .map_err(|e| ApiError::bad_request("invalid_base64", format!("image: {e}")).field("image"))?;
-    Ok(FrameRequest { image: Bytes::from(image), boxes: f.boxes, session: f.session, seq: f.seq })
+    Ok(FrameRequest { image: Bytes::from(image), boxes: f.boxes, session: f.session, seq: f.seq, time_ms: f.time_ms })
 }
 
 fn parse_boxes(data: &[u8]) -> Result<Vec<BoxInput>, ApiError> {

@@ -25,6 +25,10 @@ pub enum ClientMessage {
         boxes: Vec<BoxInput>,
         #[serde(default)]
         image: Option<String>,
+        /// The frame's time on the client's clock (video position or capture time), ms; the
+        /// session report uses it instead of receive times when every frame has one.
+        #[serde(default)]
+        time_ms: Option<f64>,
     },
 }
 

@@ -10,6 +10,7 @@ pub mod limits;
 pub mod messages;
 pub mod metrics;
 pub mod pipeline;
+pub mod sessions;
 pub mod socket;
 pub mod stream;
 pub mod watch;
@@ -48,6 +49,10 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("post", "/v1/frames"),
     ("get", "/v1/stream"),
     ("get", "/v1/sessions/{id}/watch"),
+    ("get", "/v1/sessions"),
+    ("get", "/v1/sessions/{id}"),
+    ("delete", "/v1/sessions/{id}"),
+    ("get", "/v1/sessions/{id}/report"),
 ];
 
 /// Shared by every handler; cheap to clone.
@@ -58,6 +63,8 @@ pub struct AppState {
     pub metrics: Arc<metrics::Metrics>,
     pub auth: Option<Arc<auth::ApiKeys>>,
     pub sessions: Arc<watch::SessionHub>,
+    /// Stored frames and reports of named sessions.
+    pub session_log: Arc<crate::session::SessionLog>,
     /// Flips to true once shutdown begins.
     pub shutdown: watch_channel::Receiver<bool>,
     pub connections: Arc<Semaphore>,
@@ -87,6 +94,8 @@ pub fn router(st: AppState) -> Router {
         .route("/v1/model", get(health::model))
         .route("/v1/frames", post(frames::post_frame))
         .route_layer(middleware::from_fn_with_state(st.clone(), auth::require_key));
+    // Session data is protected too; the key may come as `?token=` so a browser can open a report.
+    let session_routes = sessions::routes().route_layer(middleware::from_fn_with_state(st.clone(), sessions::require_key));
     // The WebSocket routes authenticate themselves (header, `hello` token or `?token=`).
     let open = Router::new()
         .route("/healthz", get(health::healthz))
@@ -96,6 +105,7 @@ pub fn router(st: AppState) -> Router {
         .route("/v1/sessions/{id}/watch", get(watch::watch_ws));
     let timeout = Duration::from_millis(st.cfg.request_timeout_ms);
     open.merge(protected)
+        .merge(session_routes)
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(st.cfg.limits.max_body_bytes))
         .layer(middleware::from_fn_with_state(st.clone(), metrics::track_requests))
@@ -159,14 +169,25 @@ pub struct Server {
     listener: tokio::net::TcpListener,
     state: AppState,
     shutdown_tx: watch_channel::Sender<bool>,
+    retention: Option<tokio::task::JoinHandle<()>>,
 }
 
 impl Server {
     /// Check the auth settings, start the engine on `model`, bind `cfg.addr`.
     pub async fn bind(model: Arc<dyn FrameModel>, cfg: ServerConfig) -> anyhow::Result<Server> {
         let auth = auth::resolve(&cfg)?.map(Arc::new);
+        let data_dir = cfg.data_dir.clone();
+        let session_log = tokio::task::spawn_blocking(move || crate::session::SessionLog::open(data_dir.as_deref()))
+            .await?
+            .map_err(|e| anyhow::anyhow!("opening the session log: {e}"))?;
+        let session_log = Arc::new(session_log);
+        if let Some(days) = cfg.retain_days {
+            crate::session::retention::apply(&session_log, days).await.map_err(|e| anyhow::anyhow!("session retention: {e}"))?;
+        }
+        tracing::info!(store = %session_log.store().location(), retain_days = ?cfg.retain_days, "session log open");
         let engine = Arc::new(Engine::start(model, &cfg.engine())?);
         let listener = tokio::net::TcpListener::bind(cfg.addr).await.map_err(|e| anyhow::anyhow!("binding {}: {e}", cfg.addr))?;
+        let retention = cfg.retain_days.map(|days| crate::session::retention::spawn(session_log.clone(), days));
         let (shutdown_tx, shutdown) = watch_channel::channel(false);
         let state = AppState {
             engine,
@@ -175,11 +196,12 @@ impl Server {
             metrics: Arc::default(),
             auth,
             sessions: Arc::default(),
+            session_log,
             shutdown,
             sockets: Arc::default(),
             next_stream: Arc::new(AtomicU64::new(0)),
         };
-        Ok(Server { listener, state, shutdown_tx })
+        Ok(Server { listener, state, shutdown_tx, retention })
     }
 
     pub fn local_addr(&self) -> SocketAddr {
@@ -189,7 +211,7 @@ impl Server {
     /// Serve until `shutdown` resolves, then: stop accepting, let HTTP requests and open
     /// streams finish their queued frames (streams close with 1001), drain the engine.
     pub async fn run(self, shutdown: impl Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
-        let Server { listener, state, shutdown_tx } = self;
+        let Server { listener, state, shutdown_tx, retention } = self;
         let app = router(state.clone());
         tracing::info!(addr = %listener.local_addr()?, model = %state.engine.info().name, auth = state.auth.is_some(), "serving");
         let signal = async move {
@@ -208,6 +230,12 @@ impl Server {
         }
         let engine = state.engine.clone();
         tokio::task::spawn_blocking(move || engine.shutdown()).await?;
+        if let Some(r) = retention {
+            r.abort();
+        }
+        // Every answer already waited for its commit; this only joins the writer thread.
+        let log = state.session_log.clone();
+        tokio::task::spawn_blocking(move || log.close()).await?;
         tracing::info!("stopped");
         Ok(())
     }

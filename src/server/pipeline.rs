@@ -14,6 +14,7 @@ use crate::engine::model::FrameInput;
 use crate::engine::{DropReason, Outcome, StreamKey, SubmitError};
 use crate::model::validate::validate_boxes;
 use crate::protocol::{BoxInput, ModelRef, Report};
+use crate::session::FrameRecord;
 
 /// A frame ready for the engine.
 pub struct Prepared {
@@ -106,4 +107,55 @@ fn finish(st: &AppState, mut report: Report, queue_ms: f64, stamp: Stamp) -> Rep
     report.seq = stamp.seq;
     st.metrics.observe_timings(&report.timings_ms);
     report
+}
+
+/// Where a frame came from, for the session store: frames of a named session are stored,
+/// frames without one are not (see `session`).
+#[derive(Debug, Clone)]
+pub struct Origin {
+    pub session: Option<String>,
+    pub seq: Option<i64>,
+    /// Receive time, Unix ms.
+    pub received_ms: i64,
+    /// The client's frame time, if it sent one.
+    pub time_ms: Option<f64>,
+}
+
+impl Origin {
+    pub fn new(session: Option<String>, seq: Option<i64>, received: Instant, time_ms: Option<f64>) -> Origin {
+        Origin { session, seq, received_ms: crate::session::time::unix_ms_ago(received.elapsed()), time_ms }
+    }
+
+    /// Store the answer before it is sent, so an answered frame is never lost (durability:
+    /// `session::writer`). A store failure does not withhold the answer: a report says so in
+    /// its `notes`, and it is logged.
+    pub async fn persist_answer(&self, st: &AppState, answer: &mut Answer) {
+        let (record, model) = match &*answer {
+            Answer::Report(r) => (FrameRecord::processed(r, self.received_ms, self.time_ms), r.model.clone()),
+            Answer::Dropped(reason) => (FrameRecord::dropped(self.seq, reason, self.received_ms, self.time_ms), None),
+            Answer::Error(e) => (FrameRecord::rejected(self.seq, e.code, self.received_ms, self.time_ms), None),
+        };
+        if let Err(e) = self.persist(st, record, model).await {
+            if let Answer::Report(r) = answer {
+                r.notes.push(format!("not stored in the session log: {e}"));
+            }
+        }
+    }
+
+    /// Store a frame answered with an error before it reached the engine.
+    pub async fn persist_error(&self, st: &AppState, e: &ApiError) {
+        let _ = self.persist(st, FrameRecord::rejected(self.seq, e.code, self.received_ms, self.time_ms), None).await;
+    }
+
+    /// Store a frame answered `dropped` before it reached the engine.
+    pub async fn persist_dropped(&self, st: &AppState, reason: &str) {
+        let _ = self.persist(st, FrameRecord::dropped(self.seq, reason, self.received_ms, self.time_ms), None).await;
+    }
+
+    async fn persist(&self, st: &AppState, record: FrameRecord, model: Option<ModelRef>) -> Result<(), crate::session::SessionError> {
+        let Some(session) = &self.session else { return Ok(()) };
+        st.session_log.record(session, record, model).await.inspect_err(|e| {
+            tracing::error!(session = %session, seq = ?self.seq, "storing a session frame failed: {e}");
+        })
+    }
 }

@@ -6,6 +6,7 @@
 //! answer, in the order sent: `report`, `dropped` or `error` with its seq. When the client sends
 //! faster than the model runs, the newest frame wins: a frame still waiting in the engine queue
 //! is replaced by the next one of the same stream and answered `dropped: superseded`.
+//! With a session name, each answer is stored in the session log before it is sent.
 
 use std::time::{Duration, Instant};
 
@@ -23,7 +24,7 @@ use serde::Deserialize;
 
 use super::error::ApiError;
 use super::messages::{error_text, ClientMessage, ServerMessage};
-use super::pipeline::{self, Answer, Stamp};
+use super::pipeline::{self, Answer, Origin, Stamp};
 use super::socket::{
     close_message, is_too_big, ConnPermit, Outbox, SocketGuard, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG,
 };
@@ -31,6 +32,7 @@ use super::watch::WatchEvent;
 use super::AppState;
 use crate::engine::StreamKey;
 use crate::protocol::BoxInput;
+use crate::session::live::LiveGuard;
 
 #[derive(Debug, Deserialize)]
 pub struct StreamQuery {
@@ -77,8 +79,10 @@ struct Connection {
     authed: bool,
     hello_done: bool,
     session: Option<String>,
-    /// A `frame` header waiting for its binary image.
-    header: Option<(i64, Vec<BoxInput>)>,
+    /// Keeps the session listed as live while this connection carries it.
+    live: Option<LiveGuard>,
+    /// A `frame` header waiting for its binary image: seq, boxes, client time.
+    header: Option<(i64, Vec<BoxInput>, Option<f64>)>,
     next_seq: i64,
     answers: FuturesOrdered<Pending>,
 }
@@ -91,7 +95,7 @@ enum Flow {
 
 impl Connection {
     fn new(st: AppState, authed: bool, session: Option<String>, key: StreamKey) -> Self {
-        Self { st, key, authed, hello_done: false, session, header: None, next_seq: 0, answers: FuturesOrdered::new() }
+        Self { st, key, authed, hello_done: false, session, live: None, header: None, next_seq: 0, answers: FuturesOrdered::new() }
     }
 
     async fn run(mut self, socket: WebSocket) {
@@ -145,7 +149,8 @@ impl Connection {
         match close {
             None => {
                 // Shutdown: queued frames still run; send their answers, then say goodbye.
-                if let Some((seq, _)) = self.header.take() {
+                if let Some((seq, _, time_ms)) = self.header.take() {
+                    self.origin(seq, Instant::now(), time_ms).persist_dropped(&self.st, "shutting_down").await;
                     let _ = out.send(Message::Text(ServerMessage::Dropped { seq, reason: "shutting_down" }.to_text().into()));
                 }
                 while let Some(text) = self.answers.next().await {
@@ -166,8 +171,8 @@ impl Connection {
         match msg {
             Message::Text(text) => self.handle_text(text.as_str(), out).await,
             Message::Binary(bytes) => match self.header.take() {
-                Some((seq, boxes)) => {
-                    self.process(seq, bytes, boxes).await;
+                Some((seq, boxes, time_ms)) => {
+                    self.process(seq, bytes, boxes, time_ms).await;
                     Flow::Continue
                 }
                 None => {
@@ -216,6 +221,7 @@ impl Connection {
                 if session.is_some() {
                     self.session = session;
                 }
+                self.live = self.session.as_deref().map(|s| self.st.session_log.open_stream(s));
                 let cfg = &self.st.cfg;
                 let ready = ServerMessage::Ready {
                     session: self.session.as_deref(),
@@ -227,7 +233,8 @@ impl Connection {
                 self.reply_now(ready.to_text());
                 Flow::Continue
             }
-            ClientMessage::Frame { seq, boxes, image } => {
+            ClientMessage::Frame { seq, boxes, image, time_ms } => {
+                let received = Instant::now();
                 let seq = seq.unwrap_or(self.next_seq);
                 self.next_seq = seq.saturating_add(1);
                 if !self.hello_done {
@@ -235,21 +242,22 @@ impl Connection {
                     self.reply_now(error_text(Some(seq), &e));
                     return Flow::Continue;
                 }
-                if let Some((old, _)) = self.header.take() {
+                if let Some((old, _, old_time)) = self.header.take() {
                     let e = ApiError::bad_request("missing_image", "a frame header came instead of the image of the previous one")
                         .field("image");
                     self.st.metrics.count_dropped("invalid");
-                    self.reply_now(error_text(Some(old), &e));
+                    self.reply_error(self.origin(old, received, old_time), e);
                 }
                 match image {
                     Some(b64) => match base64::engine::general_purpose::STANDARD.decode(b64.as_bytes()) {
-                        Ok(bytes) => self.process(seq, Bytes::from(bytes), boxes).await,
+                        Ok(bytes) => self.process(seq, Bytes::from(bytes), boxes, time_ms).await,
                         Err(e) => {
                             self.st.metrics.count_dropped("invalid");
-                            self.reply_now(error_text(Some(seq), &ApiError::bad_request("invalid_base64", e.to_string()).field("image")));
+                            let e = ApiError::bad_request("invalid_base64", e.to_string()).field("image");
+                            self.reply_error(self.origin(seq, received, time_ms), e);
                         }
                     },
-                    None => self.header = Some((seq, boxes)),
+                    None => self.header = Some((seq, boxes, time_ms)),
                 }
                 Flow::Continue
             }
@@ -261,25 +269,48 @@ impl Connection {
         self.answers.push_back(futures::future::ready(text).boxed());
     }
 
-    async fn process(&mut self, seq: i64, image: Bytes, boxes: Vec<BoxInput>) {
+    fn origin(&self, seq: i64, received: Instant, time_ms: Option<f64>) -> Origin {
+        Origin::new(self.session.clone(), Some(seq), received, time_ms)
+    }
+
+    /// Answer a frame with an error, after storing it as rejected; still in order.
+    fn reply_error(&mut self, origin: Origin, e: ApiError) {
+        let st = self.st.clone();
+        self.answers.push_back(
+            async move {
+                origin.persist_error(&st, &e).await;
+                error_text(origin.seq, &e)
+            }
+            .boxed(),
+        );
+    }
+
+    async fn process(&mut self, seq: i64, image: Bytes, boxes: Vec<BoxInput>, time_ms: Option<f64>) {
         let received = Instant::now();
+        let origin = self.origin(seq, received, time_ms);
         let st = self.st.clone();
         let preview = self.session.as_deref().filter(|s| st.sessions.wants_frames(s)).map(|_| st.cfg.limits.watch_frame_side);
         let prepared = match pipeline::prepare(&st, image, boxes, preview).await {
             Ok(p) => p,
             Err(e) => {
                 st.metrics.count_dropped("invalid");
-                self.reply_now(error_text(Some(seq), &e));
+                self.reply_error(origin, e);
                 return;
             }
         };
         let rx = match pipeline::submit(&st, prepared.input, Some(self.key)) {
             Ok(rx) => rx,
-            Err(answer) => {
+            Err(mut answer) => {
                 if let Answer::Dropped(reason) = &answer {
                     st.metrics.count_dropped(reason);
                 }
-                self.reply_now(render(&st, answer, seq, None, None));
+                self.answers.push_back(
+                    async move {
+                        origin.persist_answer(&st, &mut answer).await;
+                        render(&st, answer, seq, None, None)
+                    }
+                    .boxed(),
+                );
                 return;
             }
         };
@@ -288,7 +319,8 @@ impl Connection {
         let preview = prepared.preview;
         self.answers.push_back(
             async move {
-                let answer = pipeline::await_outcome(&st, rx, stamp).await;
+                let mut answer = pipeline::await_outcome(&st, rx, stamp).await;
+                origin.persist_answer(&st, &mut answer).await;
                 render(&st, answer, seq, session.as_deref(), preview)
             }
             .boxed(),
