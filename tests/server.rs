@@ -45,16 +45,23 @@ async fn routes_match_openapi_and_every_route_answers() {
         let file = r.split('"').next().unwrap();
         assert!(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/proto")).join(file).is_file(), "{file} missing");
     }
-    // Every route is routed (a 404/405 would mean ROUTES lies about the router).
+    // Every route is routed (a 405, or a 404 from the fallback, would mean ROUTES lies about
+    // the router; an unknown session's 404 says `session_not_found`).
     let client = reqwest::Client::new();
     for (method, path) in surgscene::server::ROUTES {
         let url = srv.url(&path.replace("{id}", "s1"));
         let resp = match *method {
             "get" => client.get(&url).send().await.unwrap(),
             "post" => client.post(&url).send().await.unwrap(),
+            "delete" => client.delete(&url).send().await.unwrap(),
             m => panic!("unexpected method {m}"),
         };
-        assert!(![404, 405].contains(&resp.status().as_u16()), "{method} {path} answered {}", resp.status());
+        let status = resp.status().as_u16();
+        assert_ne!(status, 405, "{method} {path}");
+        if status == 404 {
+            let body: Value = resp.json().await.unwrap();
+            assert_ne!(body["error"]["code"], "not_found", "{method} {path} is not routed");
+        }
     }
     let r = client.get(srv.url("/v2/nothing")).send().await.unwrap();
     assert_eq!(r.status(), 404);

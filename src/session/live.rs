@@ -49,6 +49,17 @@ impl LiveSessions {
         Self::entry(&mut self.lock(), id).last_frame = Some(Instant::now());
     }
 
+    /// After a delete: recent frames no longer make it live (an open stream still does).
+    pub fn forget_frames(&self, id: &str) {
+        let mut map = self.lock();
+        if let Some(l) = map.get_mut(id) {
+            l.last_frame = None;
+            if !l.is_live() {
+                map.remove(id);
+            }
+        }
+    }
+
     pub fn is_live(&self, id: &str) -> bool {
         self.lock().get(id).is_some_and(Live::is_live)
     }

@@ -151,9 +151,12 @@ impl SessionLog {
     }
 
     /// Delete every row of a session (after the frames queued before this call); returns how
-    /// many frames went. A still-live session keeps receiving frames into a new one.
+    /// many frames went. A session with an open stream stays live and its next frames start it
+    /// afresh; one fed by `POST /v1/frames` stops being live.
     pub async fn delete(&self, id: &str) -> Result<u64> {
-        self.writer.delete(id.to_string()).await
+        let deleted = self.writer.delete(id.to_string()).await?;
+        self.live.forget_frames(id);
+        Ok(deleted)
     }
 
     pub async fn delete_older_than(&self, cutoff_ms: i64) -> Result<Vec<String>> {
