@@ -17,7 +17,7 @@ cat > "$WORK/boxes.json" <<'JSON'
  {"label": "bipolar_forceps", "box": [5, 5, 30, 40]}]
 JSON
 
-"$BIN" serve --weights "$WEIGHTS" --addr 127.0.0.1:0 > "$WORK/out.log" 2> "$WORK/err.log" &
+"$BIN" serve --weights "$WEIGHTS" --addr 127.0.0.1:0 --data-dir "$WORK/data" > "$WORK/out.log" 2> "$WORK/err.log" &
 PID=$!
 for _ in $(seq 1 600); do
     grep -q 'serving on' "$WORK/out.log" 2>/dev/null && break
@@ -53,6 +53,22 @@ code=$(curl -sS -o bad.json -w '%{http_code}' -F image=@frame.png \
 
 get_has /metrics 'surgscene_frames_processed_total{result="ok"} 2'
 
+# Session reports (README "Session reports").
+for seq in 0 1 2 3; do
+    curl -fsS -F image=@frame.png -F boxes=@boxes.json -F session=or-3 -F seq=$seq -F time_ms=$((seq * 40)) "$URL/v1/frames" > /dev/null \
+        || fail "frame $seq of session or-3"
+done
+curl -fsS -F image=@frame.png -F boxes=@boxes.json -F session=gone-1 "$URL/v1/frames" > /dev/null || fail "frame of gone-1"
+get_has /v1/sessions '"id":"or-3"'
+get_has '/v1/sessions/or-3?limit=100' '"frames_processed":4'
+get_has /v1/sessions/or-3/report '"clock":"client"'
+get_has '/v1/sessions/or-3/report?format=md&open_frames=2&close_frames=3' '# Session report: or-3'
+get_has '/v1/sessions/or-3/report?format=html' '<svg'
+curl -fsS -X DELETE "$URL/v1/sessions/gone-1" > deleted.json && grep -q '"deleted_frames":1' deleted.json || fail "DELETE gone-1: $(cat deleted.json)"
+code=$(curl -sS -o nf.json -w '%{http_code}' "$URL/v1/sessions/gone-1")
+[ "$code" = 404 ] && grep -q session_not_found nf.json || fail "deleted session: $code $(cat nf.json)"
+
 kill -TERM "$PID"
 wait "$PID" || fail "server exited with $? after SIGTERM"
+"$BIN" report or-3 --data-dir "$WORK/data" --format md > report.md && grep -q '4 processed' report.md || fail "offline report: $(cat report.md)"
 echo "smoke test passed"

@@ -3,8 +3,10 @@
 //! then acknowledges each frame.
 //!
 //! Durability contract: the server sends a frame's answer only after the writer has
-//! acknowledged its commit (see `server::pipeline::persist`). So every answer a client has
-//! received is on disk; a crash loses only frames still in flight, which were never answered.
+//! acknowledged its commit (`server::pipeline::Origin::persist_answer`), i.e. each answered
+//! frame is written *before* its answer is sent. So every answer a client has received is on
+//! disk; a crash loses only frames still in flight, which were never answered. The cost is one
+//! commit (batched, WAL, no fsync) on each answer's path: tens of microseconds.
 //! Deletes and retention go through the same queue, after every frame queued before them.
 
 use std::sync::mpsc;
