@@ -48,7 +48,12 @@ fn frame(id: i64, t: f64, edges: &[(&str, &str, f32)], caption: &str) -> StoredF
             boxes,
             edges: edges
                 .iter()
-                .map(|(i, k, c)| StoredEdge { instrument: i.to_string(), tissue: "kidney".into(), interaction: k.to_string(), confidence: *c })
+                .map(|(i, k, c)| StoredEdge {
+                    instrument: i.to_string(),
+                    tissue: "kidney".into(),
+                    interaction: k.to_string(),
+                    confidence: *c,
+                })
                 .collect(),
             total_ms: Some(5.0),
         },
@@ -207,7 +212,16 @@ impl FrameModel for OracleModel {
                         Edge { subject: i, object: 0, label: labels::INTERACTIONS[o.interaction].into(), score: 0.9, scores }
                     })
                     .collect();
-                Ok(Report { nodes, edges, caption: caption.clone(), timings_ms: Default::default(), notes: vec![], model: None, session: None, seq: None })
+                Ok(Report {
+                    nodes,
+                    edges,
+                    caption: caption.clone(),
+                    timings_ms: Default::default(),
+                    notes: vec![],
+                    model: None,
+                    session: None,
+                    seq: None,
+                })
             })
             .collect()
     }
@@ -294,7 +308,8 @@ async fn a_streamed_session_reports_the_ground_truth_intervals_within_the_smooth
     let mut matched = 0;
     for key in &keys {
         let gt = runs(&truth, key);
-        let got: Vec<_> = r.timeline.interactions.iter().filter(|i| (&i.instrument, &i.tissue, &i.interaction) == (&key.0, &key.1, &key.2)).collect();
+        let got: Vec<_> =
+            r.timeline.interactions.iter().filter(|i| (&i.instrument, &i.tissue, &i.interaction) == (&key.0, &key.1, &key.2)).collect();
         // Every ground-truth run long enough to open lies inside exactly one reported interval.
         for &(a, b) in gt.iter().filter(|(a, b)| b - a + 1 >= s.open_frames) {
             let inside = got.iter().filter(|i| i.span.start_frame <= a && b <= i.span.end_frame).count();
@@ -320,21 +335,16 @@ async fn a_streamed_session_reports_the_ground_truth_intervals_within_the_smooth
     assert!(matched >= 2, "only {matched} ground-truth runs were long enough to check");
     eprintln!("{} ground-truth runs matched by {} reported intervals over {} keys", matched, r.timeline.interactions.len(), keys.len());
     // Without smoothing (1 frame to open, 1 to close) the intervals are exactly the truth's runs.
-    let raw: surgscene::session::SessionReport = client
-        .get(srv.url("/v1/sessions/synth-1/report?open_frames=1&close_frames=1"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let raw: surgscene::session::SessionReport =
+        client.get(srv.url("/v1/sessions/synth-1/report?open_frames=1&close_frames=1")).send().await.unwrap().json().await.unwrap();
     let got: BTreeSet<(Key, usize, usize)> = raw
         .timeline
         .interactions
         .iter()
         .map(|i| ((i.instrument.clone(), i.tissue.clone(), i.interaction.clone()), i.span.start_frame, i.span.end_frame))
         .collect();
-    let want: BTreeSet<(Key, usize, usize)> = keys.iter().flat_map(|k| runs(&truth, k).into_iter().map(move |(a, b)| (k.clone(), a, b))).collect();
+    let want: BTreeSet<(Key, usize, usize)> =
+        keys.iter().flat_map(|k| runs(&truth, k).into_iter().map(move |(a, b)| (k.clone(), a, b))).collect();
     assert_eq!(got, want);
     // Instruments: every visible frame counted.
     for u in &r.timeline.instruments {
@@ -450,7 +460,8 @@ fn start_binary(data_dir: &Path) -> Child {
     let mut line = String::new();
     let mut stdout = std::io::BufReader::new(proc.stdout.take().unwrap());
     stdout.read_line(&mut line).unwrap();
-    let addr = line.trim().strip_prefix("surgscene serving on http://").unwrap_or_else(|| panic!("unexpected first line {line:?}")).to_string();
+    let addr =
+        line.trim().strip_prefix("surgscene serving on http://").unwrap_or_else(|| panic!("unexpected first line {line:?}")).to_string();
     Child { proc, addr, _stdout: stdout }
 }
 
@@ -467,7 +478,9 @@ async fn sigkill_mid_session_loses_no_answered_frame() {
     let sender = tokio::spawn(async move {
         for seq in 0..100_000i64 {
             let header = json!({"type": "frame", "seq": seq, "time_ms": seq * 40, "boxes": b});
-            if tx.send(Message::Text(header.to_string().into())).await.is_err() || tx.send(Message::Binary(img.clone().into())).await.is_err() {
+            if tx.send(Message::Text(header.to_string().into())).await.is_err()
+                || tx.send(Message::Binary(img.clone().into())).await.is_err()
+            {
                 return;
             }
             tokio::time::sleep(Duration::from_millis(1)).await;
@@ -576,7 +589,8 @@ fn an_old_database_is_migrated_and_reopening_is_idempotent() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn delete_removes_every_row_and_then_the_session_is_not_found() {
     let dir = tempfile::tempdir().unwrap();
-    let srv = start_server(Arc::new(TestModel::instant()), ServerConfig { data_dir: Some(dir.path().to_path_buf()), ..test_config() }).await;
+    let srv =
+        start_server(Arc::new(TestModel::instant()), ServerConfig { data_dir: Some(dir.path().to_path_buf()), ..test_config() }).await;
     let client = reqwest::Client::new();
     let body = |seq: i64| {
         use base64::Engine as _;
@@ -696,4 +710,23 @@ async fn session_routes_need_the_key_and_accept_it_as_a_token() {
     assert_eq!((e["error"]["code"].as_str(), e["error"]["field"].as_str()), (Some("invalid_query"), Some("format")));
     let r = client.get(srv.url("/v1/sessions/x/report?open_frames=0&token=k3y")).send().await.unwrap();
     assert_eq!(r.status(), 400);
+}
+
+/// What each answer waits for: one frame committed through the writer thread to a WAL file.
+/// Printed as a figure; the bound only catches a pathological store (an fsync per commit on a
+/// slow disk, a lock held across batches).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_single_frame_commit_is_cheap() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = surgscene::session::SessionLog::open(Some(dir.path())).unwrap();
+    let f = sequence("G").remove(0).frame;
+    let n = 300;
+    let t = Instant::now();
+    for seq in 0..n {
+        log.record("bench", FrameRecord { seq: Some(seq), ..f.clone() }, None).await.unwrap();
+    }
+    let per = t.elapsed() / n as u32;
+    eprintln!("one frame stored and acknowledged: {per:?} (mean of {n}, sequential)");
+    assert_eq!(log.store().session("bench").unwrap().unwrap().frames_processed, n as u64);
+    assert!(per < Duration::from_millis(20), "{per:?} per commit");
 }

@@ -115,12 +115,9 @@ async fn read_multipart(mut mp: Multipart) -> Result<FrameRequest, ApiError> {
             }
             "time_ms" => {
                 let text = utf8(&data, "time_ms")?;
-                let t = text
-                    .trim()
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|t| t.is_finite())
-                    .ok_or_else(|| ApiError::bad_request("invalid_field", format!("time_ms {text:?} is not a finite number")).field("time_ms"))?;
+                let t = text.trim().parse::<f64>().ok().filter(|t| t.is_finite()).ok_or_else(|| {
+                    ApiError::bad_request("invalid_field", format!("time_ms {text:?} is not a finite number")).field("time_ms")
+                })?;
                 time_ms = Some(t);
             }
             other => {

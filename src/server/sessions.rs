@@ -99,7 +99,9 @@ async fn detail(State(st): State<AppState>, Path(id): Path<String>, uri: axum::h
     let offset = q.offset.unwrap_or(0);
     let limit = q.limit.unwrap_or(DEFAULT_FRAME_PAGE);
     if limit == 0 || limit > MAX_FRAME_PAGE {
-        return Err(ApiError::bad_request("invalid_query", format!("limit = {limit}: must be between 1 and {MAX_FRAME_PAGE}")).field("limit"));
+        return Err(
+            ApiError::bad_request("invalid_query", format!("limit = {limit}: must be between 1 and {MAX_FRAME_PAGE}")).field("limit")
+        );
     }
     let (summary, frames) = st.session_log.detail(&id, offset, limit).await.map_err(api_error)?;
     let next_offset = (frames.len() as u64 == limit && offset + limit < summary.frames_seen).then_some(offset + limit);
@@ -137,7 +139,8 @@ struct ReportQuery {
 async fn report(State(st): State<AppState>, Path(id): Path<String>, uri: axum::http::Uri) -> Result<Response, ApiError> {
     let q: ReportQuery = query(&uri)?;
     let d = Smoothing::default();
-    let smoothing = Smoothing { open_frames: q.open_frames.unwrap_or(d.open_frames), close_frames: q.close_frames.unwrap_or(d.close_frames) };
+    let smoothing =
+        Smoothing { open_frames: q.open_frames.unwrap_or(d.open_frames), close_frames: q.close_frames.unwrap_or(d.close_frames) };
     smoothing.validate(MAX_SMOOTHING_FRAMES).map_err(|m| {
         let field = if m.starts_with("open") { "open_frames" } else { "close_frames" };
         ApiError::bad_request("invalid_query", m).field(field)

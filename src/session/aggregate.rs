@@ -120,10 +120,8 @@ fn interaction_intervals(order: &[&StoredFrame], processed: &[usize], s: Smoothi
 
 fn instrument_usage(order: &[&StoredFrame], processed: &[usize], s: Smoothing, span_of: &dyn Fn(&Run) -> Span) -> Vec<InstrumentUsage> {
     let is_tissue = |label: &str| labels::node_class(label) == Some(labels::TISSUE);
-    let present: Vec<BTreeSet<&str>> = processed
-        .iter()
-        .map(|&i| order[i].frame.boxes.iter().map(|b| b.label.as_str()).filter(|l| !is_tissue(l)).collect())
-        .collect();
+    let present: Vec<BTreeSet<&str>> =
+        processed.iter().map(|&i| order[i].frame.boxes.iter().map(|b| b.label.as_str()).filter(|l| !is_tissue(l)).collect()).collect();
     // First appearance order.
     let mut first: BTreeMap<&str, usize> = BTreeMap::new();
     for (p, set) in present.iter().enumerate() {
@@ -148,7 +146,8 @@ fn instrument_usage(order: &[&StoredFrame], processed: &[usize], s: Smoothing, s
 }
 
 fn caption_ranges(order: &[&StoredFrame], processed: &[usize], s: Smoothing, span_of: &dyn Fn(&Run) -> Span) -> Vec<CaptionRange> {
-    let texts: Vec<Option<&str>> = processed.iter().map(|&i| order[i].frame.caption.as_deref().map(str::trim).filter(|t| !t.is_empty())).collect();
+    let texts: Vec<Option<&str>> =
+        processed.iter().map(|&i| order[i].frame.caption.as_deref().map(str::trim).filter(|t| !t.is_empty())).collect();
     let distinct: BTreeSet<&str> = texts.iter().flatten().copied().collect();
     let mut out: Vec<CaptionRange> = distinct
         .into_iter()

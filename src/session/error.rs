@@ -12,7 +12,9 @@ pub enum SessionError {
     CreateDir { path: PathBuf, source: std::io::Error },
     #[error("session database {location}: {source}")]
     Sqlite { location: String, source: rusqlite::Error },
-    #[error("session database {location} has schema version {found}, newer than this surgscene understands ({supported}); upgrade surgscene")]
+    #[error(
+        "session database {location} has schema version {found}, newer than this surgscene understands ({supported}); upgrade surgscene"
+    )]
     SchemaTooNew { location: String, found: i64, supported: i64 },
     #[error("session database {location}: migration to version {version} failed: {source}")]
     Migration { location: String, version: i64, source: rusqlite::Error },

@@ -33,7 +33,8 @@ pub fn frame_counts(c: &FrameCounts) -> String {
 
 pub fn smoothing(r: &SessionReport) -> String {
     let s = &r.timeline.smoothing;
-    let ignored = if s.ignored_interactions.is_empty() { String::new() } else { format!("; ignored: {}", s.ignored_interactions.join(", ")) };
+    let ignored =
+        if s.ignored_interactions.is_empty() { String::new() } else { format!("; ignored: {}", s.ignored_interactions.join(", ")) };
     format!(
         "{}: an interval opens after {} consecutive and closes after {} consecutive processed frames{}",
         s.method, s.params.open_frames, s.params.close_frames, ignored

@@ -12,8 +12,8 @@ use crate::labels;
 
 /// One colour per interaction class, in `labels::INTERACTIONS` order (Idle never drawn).
 const PALETTE: [&str; 13] = [
-    "#9e9e9e", "#1f77b4", "#ff7f0e", "#2ca02c", "#17becf", "#d62728", "#8c564b", "#9467bd", "#e377c2", "#bcbd22", "#7f7f7f",
-    "#393b79", "#637939",
+    "#9e9e9e", "#1f77b4", "#ff7f0e", "#2ca02c", "#17becf", "#d62728", "#8c564b", "#9467bd", "#e377c2", "#bcbd22", "#7f7f7f", "#393b79",
+    "#637939",
 ];
 
 fn colour(interaction: &str) -> &'static str {
@@ -164,7 +164,13 @@ fn lanes(r: &SessionReport) -> Vec<Lane> {
             .iter()
             .filter(|i| i.instrument == inst && i.tissue == tissue)
             .map(|i| {
-                let tip = format!("{}: {}–{}, confidence {:.2}", label(&i.interaction), clock_time(i.span.start_s), clock_time(i.span.end_s), i.mean_confidence);
+                let tip = format!(
+                    "{}: {}–{}, confidence {:.2}",
+                    label(&i.interaction),
+                    clock_time(i.span.start_s),
+                    clock_time(i.span.end_s),
+                    i.mean_confidence
+                );
                 (i.span.clone(), colour(&i.interaction), tip)
             })
             .collect();

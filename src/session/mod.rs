@@ -29,8 +29,8 @@ pub mod writer;
 use std::path::Path;
 use std::sync::Arc;
 
-pub use error::SessionError;
 use error::Result;
+pub use error::SessionError;
 pub use hysteresis::Smoothing;
 use live::{LiveGuard, LiveSessions};
 pub use record::{FrameRecord, FrameStatus, StoredFrame};
@@ -99,7 +99,9 @@ impl SessionLog {
 
     async fn blocking<T: Send + 'static>(&self, f: impl FnOnce(&Store) -> Result<T> + Send + 'static) -> Result<T> {
         let store = self.store.clone();
-        tokio::task::spawn_blocking(move || f(&store)).await.unwrap_or_else(|e| Err(SessionError::WriteFailed(format!("store task failed: {e}"))))
+        tokio::task::spawn_blocking(move || f(&store))
+            .await
+            .unwrap_or_else(|e| Err(SessionError::WriteFailed(format!("store task failed: {e}"))))
     }
 
     /// Stored sessions (most recent first), then live ones with no stored frame yet.

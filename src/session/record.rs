@@ -88,7 +88,12 @@ impl FrameRecord {
             edges: report
                 .edges
                 .iter()
-                .map(|e| StoredEdge { instrument: label(e.subject), tissue: label(e.object), interaction: e.label.clone(), confidence: e.score })
+                .map(|e| StoredEdge {
+                    instrument: label(e.subject),
+                    tissue: label(e.object),
+                    interaction: e.label.clone(),
+                    confidence: e.score,
+                })
                 .collect(),
             total_ms: report.timings_ms.get("total").copied(),
         }

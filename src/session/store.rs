@@ -338,7 +338,8 @@ fn location_name(l: &Location) -> String {
     }
 }
 
-const SESSION_COLUMNS: &str = "SELECT id, created_ms, last_frame_ms, frames_processed, frames_dropped, frames_rejected, model_name, weights_hash FROM sessions";
+const SESSION_COLUMNS: &str =
+    "SELECT id, created_ms, last_frame_ms, frames_processed, frames_dropped, frames_rejected, model_name, weights_hash FROM sessions";
 
 fn session_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<StoredSession> {
     let name: Option<String> = r.get(6)?;

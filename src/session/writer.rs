@@ -6,7 +6,8 @@
 //! acknowledged its commit (`server::pipeline::Origin::persist_answer`), i.e. each answered
 //! frame is written *before* its answer is sent. So every answer a client has received is on
 //! disk; a crash loses only frames still in flight, which were never answered. The cost is one
-//! commit (batched, WAL, no fsync) on each answer's path: tens of microseconds.
+//! commit on each answer's path (batched with whatever else is queued; WAL, no fsync): about
+//! 0.3 ms per frame committed one by one (`tests/sessions.rs`, `a_single_frame_commit_is_cheap`).
 //! Deletes and retention go through the same queue, after every frame queued before them.
 
 use std::sync::mpsc;
