@@ -157,6 +157,6 @@ fn caption_ranges(order: &[&StoredFrame], processed: &[usize], s: Smoothing, spa
                 .map(move |run| CaptionRange { text: text.to_string(), span: span_of(&run) })
         })
         .collect();
-    out.sort_by(|a, b| (a.span.start_frame, a.span.end_frame).cmp(&(b.span.start_frame, b.span.end_frame)));
+    out.sort_by_key(|c| (c.span.start_frame, c.span.end_frame));
     out
 }

@@ -23,7 +23,8 @@ use super::store::{NewFrame, Store};
 pub const MAX_BATCH: usize = 512;
 
 enum Command {
-    Insert(NewFrame, oneshot::Sender<Result<()>>),
+    /// Boxed: a frame is large next to the other commands.
+    Insert(Box<NewFrame>, oneshot::Sender<Result<()>>),
     Delete(String, oneshot::Sender<Result<u64>>),
     Retain(i64, oneshot::Sender<Result<Vec<String>>>),
 }
@@ -48,7 +49,7 @@ impl Writer {
     /// Queue a frame; resolves once it is committed.
     pub async fn insert(&self, frame: NewFrame) -> Result<()> {
         let (done, rx) = oneshot::channel();
-        if !self.send(Command::Insert(frame, done)) {
+        if !self.send(Command::Insert(Box::new(frame), done)) {
             return Err(SessionError::WriterStopped);
         }
         rx.await.unwrap_or(Err(SessionError::WriterStopped))
@@ -97,12 +98,12 @@ fn run(store: &Store, rx: mpsc::Receiver<Command>) {
         };
         match first {
             Command::Insert(frame, done) => {
-                let mut frames = vec![frame];
+                let mut frames = vec![*frame];
                 let mut acks = vec![done];
                 while frames.len() < MAX_BATCH {
                     match rx.try_recv() {
                         Ok(Command::Insert(f, d)) => {
-                            frames.push(f);
+                            frames.push(*f);
                             acks.push(d);
                         }
                         Ok(other) => {
