@@ -15,5 +15,6 @@ pub mod labels;
 pub mod model;
 pub mod protocol;
 pub mod server;
+pub mod session;
 pub mod train;
 pub mod weights;

@@ -11,6 +11,7 @@ pub mod eval;
 pub mod experiment;
 pub mod infer;
 pub mod init;
+pub mod report;
 pub mod score;
 pub mod serve;
 pub mod stream;
@@ -48,6 +49,8 @@ pub enum Command {
     Score(score::Args),
     /// Run a whole study: `experiment paper` reproduces the paper's Tables 1–2 on synthetic data.
     Experiment(experiment::Args),
+    /// Print a session's postoperative report from a server's --data-dir, offline.
+    Report(report::Args),
 }
 
 /// Run a parsed command line.
@@ -64,6 +67,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(a) => eval::run(a),
         Command::Score(a) => score::run(a),
         Command::Experiment(a) => experiment::run(a),
+        Command::Report(a) => report::run(a),
     }
 }
 
