@@ -6,6 +6,7 @@
 //! import of the authors' PyTorch files); `train`; `engine` (inference worker) → `server`;
 //! `protocol` holds the wire types; `cli` one file per subcommand.
 
+pub mod bench;
 pub mod cli;
 pub mod data;
 pub mod engine;

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod bench;
 pub mod convert;
 pub mod data;
 pub mod eval;
@@ -39,6 +40,8 @@ pub enum Command {
     Eval(eval::Args),
     /// Compute caption or interaction metrics from JSON files (SPEC §8).
     Score(score::Args),
+    /// Performance figures: `bench model` (stages, GFLOP/s, peaks) or `bench server` (streams).
+    Bench(bench::Args),
 }
 
 /// Run a parsed command line.
@@ -53,5 +56,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Score(a) => score::run(a),
+        Command::Bench(a) => bench::run(a),
     }
 }

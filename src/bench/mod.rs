@@ -1,0 +1,21 @@
+//! Benchmarks (issue #8): figures, not timed tests. `model` times every stage of one frame,
+//! `server` drives real WebSocket streams against the server; `peak` measures the machine's
+//! limits in the same run; `stats` is the one place percentiles are computed.
+//! `bench/compare.sh` runs the same workloads in PyTorch, ONNX Runtime and OpenVINO.
+
+pub mod flops;
+pub mod input;
+pub mod model;
+pub mod peak;
+pub mod rss;
+pub mod server;
+pub mod stats;
+pub mod threads;
+
+/// The CPU's model name (`/proc/cpuinfo`), or `unknown CPU`.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into())
+}
