@@ -119,6 +119,14 @@ fn bench_model_refuses_what_it_cannot_run_with_a_clear_message() {
 }
 
 #[test]
+fn bench_model_runs_a_frame_with_only_the_tissue_box() {
+    // One crop, no instrument: the graph has no edges (the paper variant's "1 crop" workload).
+    let v = json_of(&bench(&["--weights", "tests/fixtures/tiny/native", "--boxes", "1", "--size", "32x32", "--no-peaks", "--json"]));
+    check_stages(&v, 1);
+    assert_eq!(v["model"]["boxes"], 1);
+}
+
+#[test]
 fn bench_model_text_output_names_every_stage() {
     let out = bench(&["--weights", "tests/fixtures/tiny_frame/native", "--no-peaks"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

@@ -150,7 +150,8 @@ impl MtlModel {
         let t0 = Instant::now();
         let valid = self.validate(image, boxes)?;
         let out = self.forward(image, &valid)?;
-        let probs = candle_nn::ops::softmax(&out.edge_logits, 1)?.to_vec2::<f32>()?;
+        // A frame with no instrument has no edges; candle's softmax refuses an empty tensor.
+        let probs = if out.edges.is_empty() { vec![] } else { candle_nn::ops::softmax(&out.edge_logits, 1)?.to_vec2::<f32>()? };
         let edges = out
             .edges
             .iter()
