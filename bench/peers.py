@@ -152,6 +152,8 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--iters", type=int, default=3)
+    ap.add_argument("--surgscene-warmup", type=int, default=1,
+                    help="untimed iterations inside each surgscene run (0 counts its first, cold iteration)")
     ap.add_argument("--workloads", default="crop1,crop6,frame640,frame1280")
     ap.add_argument("--engines", default=",".join(ENGINES))
     ap.add_argument("--out-md", type=Path)
@@ -184,7 +186,9 @@ def main():
         weights = args.weights_crop if wkey == "crop" else args.weights_frame
         log(f"== {wl}: {title}")
         io_path = args.workdir / f"{wl}-io.safetensors"
-        first, cmd = surgscene_run(args.surgscene, weights, flags, nbox, T, 1, 0, ["--no-peaks", "--save-io", str(io_path)])
+        # surgscene's first run saves the input/output for the peers; its timings are round 1's.
+        first, cmd = surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters, args.surgscene_warmup,
+                                   ["--no-peaks", "--samples", "--save-io", str(io_path)])
         io = load_file(str(io_path))
         cfg, ext, cap, graph, words = load_native(weights)
         x = io["input"].to(torch.float32).contiguous()
@@ -272,7 +276,8 @@ def main():
             order = engines[r % len(engines):] + engines[:r % len(engines)]
             for e in order:
                 if e == "surgscene":
-                    js, _ = surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters, 1, ["--no-peaks", "--samples"])
+                    js = first if r == 0 else surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters,
+                                                            args.surgscene_warmup, ["--no-peaks", "--samples"])[0]
                     samples["surgscene"] += js["samples"]["extractor"]
                     samples["surgscene-heads"] += js["samples"]["heads"]
                     samples["surgscene-whole"] += js["samples"]["model_total"]
@@ -287,16 +292,21 @@ def main():
         results[wl] = {"title": title, "gflop": first["extractor"]["gflop"], "boxes": nbox, "input": first["model"]["input"],
                        "medians_ms": med, "n": {k: len(v) for k, v in samples.items() if v}, "checks": checks,
                        "surgscene_command": cmd}
+        write(args, T, peak_json, versions, peaks, load_before, results)  # after each workload: partial runs survive
+    print(write(args, T, peak_json, versions, peaks, load_before, results))
 
+
+def write(args, T, peak_json, versions, peaks, load_before, results):
     out = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "cpu": peak_json["cpu"], "threads": T,
-           "rounds": args.rounds, "iters": args.iters, "versions": versions, "surgscene_version": peak_json["surgscene_version"],
-           "peaks_gflops": peaks, "loadavg_before": load_before, "loadavg_after": os.getloadavg(), "workloads": results}
+           "rounds": args.rounds, "iters": args.iters, "surgscene_warmup": args.surgscene_warmup, "versions": versions,
+           "surgscene_version": peak_json["surgscene_version"], "peaks_gflops": peaks, "loadavg_before": load_before,
+           "loadavg_after": os.getloadavg(), "workloads": results}
     md = render_md(out)
-    print(md)
     if args.out_md:
         args.out_md.write_text(md)
     if args.out_json:
         args.out_json.write_text(json.dumps(out, indent=1) + "\n")
+    return md
 
 
 def fmt(v):
@@ -310,7 +320,7 @@ def render_md(o):
         f"# surgscene vs peers — {o['date']}",
         "",
         f"CPU: {o['cpu']}; {o['threads']} threads for every engine; {o['rounds']} rounds × {o['iters']} iterations, "
-        f"engines alternating; medians in ms. surgscene {o['surgscene_version']}, PyTorch {v['torch']}, "
+        f"engines alternating (surgscene warm-up {o['surgscene_warmup']} per run, peers warmed up once); medians in ms. surgscene {o['surgscene_version']}, PyTorch {v['torch']}, "
         f"ONNX Runtime {v['onnxruntime']}, OpenVINO {v['openvino']}. Load average before/after: "
         f"{o['loadavg_before'][0]:.2f} / {o['loadavg_after'][0]:.2f} (shared machine: treat as upper bounds).",
         "",
@@ -334,6 +344,9 @@ def render_md(o):
         lines.append(f"| {r['title']} | {r['gflop']:.1f} | {fmt(s)} | {fmt(m.get('torch'))} | {fmt(m.get('ort'))} | "
                      f"{fmt(m.get('ov-f32'))} | {fmt(m.get('ov-bf16'))} | {ratio} | {rbf} | {fmt(gf)}{pct} |")
     lines += ["", "## Heads (caption encoder + beam search + graph) and the whole frame (crop/resize + extractor + heads), vs PyTorch eager", "",
+              "The PyTorch side is the reference implementation of tests/reference/ (written for exactness: a "
+              "Python loop per beam step and per graph node), so these ratios compare against an unoptimised "
+              "eager program, not a tuned peer.", "",
               "| workload | surgscene heads | PyTorch heads | ratio | surgscene whole | PyTorch whole | ratio |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     for wl, r in o["workloads"].items():
@@ -351,7 +364,7 @@ def render_md(o):
                 lines.append(f"| {wl} | {e} | {c['max_abs']:.3g} | {c['max_rel_to_max']:.2e} |")
             else:
                 lines.append(f"| {wl} | {e} | caption {'identical' if c['same_caption'] else 'DIFFERS'}: {c['caption_torch']!r} | |")
-    lines += ["", "surgscene commands (per round, with `--iters`/`--warmup 1 --no-peaks --samples`):", ""]
+    lines += ["", "surgscene commands (the first run of each workload; later rounds drop `--save-io`):", ""]
     lines += [f"- `{r['surgscene_command']}`" for r in o["workloads"].values()]
     return "\n".join(lines) + "\n"
 
