@@ -4,6 +4,7 @@ use std::ffi::OsString;
 
 use clap::{Parser, Subcommand};
 
+pub mod bench;
 pub mod config_file;
 pub mod convert;
 pub mod data;
@@ -51,6 +52,8 @@ pub enum Command {
     Experiment(experiment::Args),
     /// Print a session's postoperative report from a server's --data-dir, offline.
     Report(report::Args),
+    /// Performance figures: `bench model` (stages, GFLOP/s, peaks) or `bench server` (streams).
+    Bench(bench::Args),
 }
 
 /// Run a parsed command line.
@@ -68,6 +71,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Score(a) => score::run(a),
         Command::Experiment(a) => experiment::run(a),
         Command::Report(a) => report::run(a),
+        Command::Bench(a) => bench::run(a),
     }
 }
 
