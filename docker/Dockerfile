@@ -47,8 +47,10 @@ RUN if [ ! -f /opt/surgscene/weights/config.json ] && [ "$ALLOW_NO_WEIGHTS" != "
 # server refuse to start without an API key, which is what a container should do.
 ENV SURGSCENE_ADDR=0.0.0.0:8080 \
     SURGSCENE_WEIGHTS=/opt/surgscene/weights \
-    SURGSCENE_LOG_FORMAT=json
-# Session-report store of issue #6 (not written yet); a volume so reports outlive the container.
+    SURGSCENE_LOG_FORMAT=json \
+    SURGSCENE_DATA_DIR=/var/lib/surgscene \
+    SURGSCENE_RETAIN_DAYS=30
+# The session-report store (SQLite, no pixels): a volume so reports outlive the container.
 VOLUME ["/var/lib/surgscene"]
 WORKDIR /var/lib/surgscene
 USER 10001:10001

@@ -22,6 +22,8 @@ services:
       SURGSCENE_LOG_FORMAT: json
       SURGSCENE_WORKERS: "1"
       SURGSCENE_QUEUE_CAPACITY: "64"
+      SURGSCENE_DATA_DIR: /var/lib/surgscene
+      SURGSCENE_RETAIN_DAYS: "30"
     secrets:
       - api_keys
     volumes:
@@ -31,7 +33,7 @@ services:
         source: ${WEIGHTS_DIR:-../weights}
         target: /opt/surgscene/weights
         read_only: true
-      # Session-report store (issue #6).
+      # Session-report store (SQLite under --data-dir; no frame pixels).
       - reports:/var/lib/surgscene
     read_only: true
     tmpfs:

@@ -62,6 +62,16 @@ spec:
               value: "64"
             - name: SURGSCENE_MAX_CONNECTIONS
               value: "256"
+            # Session reports (SQLite) on the shared PVC mounted below, one folder per pod:
+            # SQLite's WAL must not be shared between hosts. Older sessions are deleted.
+            - name: POD_NAME
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.name
+            - name: SURGSCENE_DATA_DIR
+              value: /var/lib/surgscene/$(POD_NAME)
+            - name: SURGSCENE_RETAIN_DAYS
+              value: "30"
           # The port opens only once the model is loaded; give a slow load up to 2 minutes.
           startupProbe:
             httpGet:
