@@ -45,7 +45,7 @@ pub struct PaperArgs {
     /// Study folder: data, every stage's run folder, RESULTS.md, results.json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Sizes and epochs: `smoke` (seconds, for tests), `small` (a 2-core CPU in about an hour),
+    /// Sizes and epochs: `smoke` (seconds, for tests), `small` (about 1.5 h on a busy 2-core CPU),
     /// `full` (the paper's widths, crop variant and epochs; days on a CPU).
     #[arg(long, value_enum, default_value = "small")]
     pub preset: Preset,
