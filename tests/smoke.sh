@@ -7,6 +7,9 @@ set -euo pipefail
 
 BIN=${1:?usage: tests/smoke.sh BIN WEIGHTS_DIR}
 WEIGHTS=${2:?usage: tests/smoke.sh BIN WEIGHTS_DIR}
+# Absolute paths: the script works in a temporary folder.
+BIN=$(cd "$(dirname "$BIN")" && pwd)/$(basename "$BIN")
+WEIGHTS=$(cd "$WEIGHTS" && pwd)
 WORK=$(mktemp -d)
 trap 'kill "$PID" 2>/dev/null || true; rm -rf "$WORK"' EXIT
 
