@@ -105,10 +105,18 @@ fn bench_model_runs_the_crop_fixture_and_saves_the_extractor_io() {
 
 #[test]
 fn bench_model_refuses_what_it_cannot_run_with_a_clear_message() {
+    // bf16 runs where AMX is; elsewhere it says so instead of timing an f32 run as bf16.
     let out = bench(&["--weights", "tests/fixtures/tiny_frame/native", "--dtype", "bf16", "--no-peaks", "--json"]);
+    if surgscene::model::kernels::amx::available().is_ok() {
+        assert_eq!(json_of(&out)["dtype"], "bf16");
+    } else {
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--dtype bf16") && err.contains("AMX"), "{err}");
+    }
+    let out = bench(&["--weights", "tests/fixtures/tiny_frame/native", "--dtype", "f16", "--no-peaks", "--json"]);
     assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--dtype bf16") && err.contains("f32 only"), "{err}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--dtype f16"));
 
     let out = bench(&["--weights", "tests/fixtures/tiny_frame/native", "--variant", "crop", "--no-peaks"]);
     assert!(!out.status.success());
@@ -135,4 +143,32 @@ fn bench_model_text_output_names_every_stage() {
         assert!(text.lines().any(|l| l.starts_with(s)), "no row for {s}:\n{text}");
     }
     assert!(text.contains("frames/s") && text.contains("GFLOP/s"));
+}
+
+/// `bench precision` on the bundled default model: bf16 against f32 on real synthetic scenes.
+/// Two frames keep it quick; the figures it prints are checked for consistency, and on a CPU
+/// without AMX it must refuse with the reason.
+#[test]
+fn bench_precision_counts_changed_frames_on_the_default_model() {
+    let out = Command::new(env!("CARGO_BIN_EXE_surgscene"))
+        .args(["bench", "precision", "--frames", "2", "--frames-per-sequence", "1", "--threads", "1", "--json"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("the binary runs");
+    if surgscene::model::kernels::amx::available().is_err() {
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("AMX"));
+        return;
+    }
+    let v = json_of(&out);
+    assert_eq!(v["frames"], 2);
+    assert_eq!(v["dtype"], "bf16");
+    let n = |k: &str| v[k].as_u64().unwrap_or_else(|| panic!("{k}: {v}"));
+    assert!(n("edges") >= 1, "the synthetic scenes have instruments: {v}");
+    assert!(n("frames_label_changed") <= n("frames_changed") + n("frames_caption_changed"));
+    assert!(n("frames_changed") <= 2 && n("frames_changed") <= n("frames_label_changed") + n("frames_caption_changed"));
+    let dp = v["max_prob_diff"].as_f64().unwrap();
+    // bf16 really ran (the probabilities moved) and stayed close.
+    assert!(dp > 0.0 && dp < 0.05, "{v}");
+    assert!(v["extractor_ms_f32"].as_f64().unwrap() > 0.0 && v["extractor_ms_reduced"].as_f64().unwrap() > 0.0);
 }

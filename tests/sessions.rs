@@ -194,6 +194,7 @@ impl FrameModel for OracleModel {
             vocab_size: 41,
             weights_hash: "feedfacefeedface".into(),
             caption_regions: 6,
+            precision: None,
         }
     }
     fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {

@@ -1,12 +1,14 @@
 //! Benchmarks (issue #8): figures, not timed tests. `model` times every stage of one frame,
 //! `server` drives real WebSocket streams against the server; `peak` measures the machine's
-//! limits in the same run; `stats` is the one place percentiles are computed.
+//! limits in the same run; `precision` counts the answers bf16 changes against f32; `stats` is
+//! the one place percentiles are computed.
 //! `bench/compare.sh` runs the same workloads in PyTorch, ONNX Runtime and OpenVINO.
 
 pub mod flops;
 pub mod input;
 pub mod model;
 pub mod peak;
+pub mod precision;
 pub mod rss;
 pub mod server;
 pub mod stats;

@@ -17,7 +17,7 @@ use super::input::{synthetic_frame, Encoding};
 use super::peak::{measure_all, PeakOptions, Peaks};
 use super::stats::{format_header, format_row, Summary};
 use crate::model::config::{ModelConfig, Variant};
-use crate::model::extractor::Extractor;
+use crate::model::extractor::{Extractor, Precision};
 use crate::model::mtl::{default_weights_dir, MtlModel};
 
 /// Numeric precision of the model's compute.
@@ -154,13 +154,13 @@ pub struct ModelBenchReport {
 /// The one place reduced precision plugs in: convert the model for `dtype` or say clearly why
 /// it cannot run. Today every kernel is f32 (candle's CPU matmul has no bf16, and its f16
 /// element-wise ops are scalar, see PERF_BASELINE.md), so f16/bf16 are refused.
-pub fn apply_dtype(_model: &mut MtlModel, dtype: BenchDtype) -> anyhow::Result<()> {
+pub fn apply_dtype(model: &mut MtlModel, dtype: BenchDtype) -> anyhow::Result<()> {
     match dtype {
         BenchDtype::F32 => Ok(()),
-        BenchDtype::F16 | BenchDtype::Bf16 => anyhow::bail!(
-            "--dtype {}: this build runs the model in f32 only (no reduced-precision extractor kernels yet); use --dtype f32",
-            if dtype == BenchDtype::F16 { "f16" } else { "bf16" }
-        ),
+        // bf16 products on AMX with f32 accumulation in the extractor's convolutions; the
+        // heads stay f32. An error (not a silent f32 run) where AMX is missing.
+        BenchDtype::Bf16 => model.extractor.set_precision(Precision::Bf16).map_err(|e| anyhow::anyhow!("--dtype bf16: {e}")),
+        BenchDtype::F16 => anyhow::bail!("--dtype f16: no f16 kernels (this CPU's fast reduced-precision path is AMX bf16); use --dtype bf16 or f32"),
     }
 }
 

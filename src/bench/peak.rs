@@ -149,62 +149,7 @@ mod x86 {
         );
     }
 
-    /// CPUID.(EAX=7, ECX=0):EDX bits 22 (AMX-BF16) and 24 (AMX-TILE).
-    // `__cpuid` became safe in newer Rust; the MSRV (1.89) still needs the block.
-    #[allow(unused_unsafe)]
-    pub fn cpu_has_amx_bf16() -> bool {
-        // SAFETY: CPUID exists on every x86-64 CPU; leaf 7 is read only if max leaf ≥ 7.
-        let max_leaf = unsafe { std::arch::x86_64::__cpuid(0) }.eax;
-        if max_leaf < 7 {
-            return false;
-        }
-        let edx = unsafe { std::arch::x86_64::__cpuid_count(7, 0) }.edx;
-        edx & (1 << 22) != 0 && edx & (1 << 24) != 0
-    }
-
-    /// Ask Linux for permission to use the AMX tile data state (needed once per process before
-    /// the first tile instruction, else it faults): `arch_prctl(ARCH_REQ_XCOMP_PERM,
-    /// XFEATURE_XTILEDATA)`, issued directly (x86-64 syscall 158) to keep libc out of the
-    /// dependency list for one call.
-    #[cfg(target_os = "linux")]
-    pub fn request_amx_permission() -> Result<(), String> {
-        const SYS_ARCH_PRCTL: i64 = 158;
-        const ARCH_REQ_XCOMP_PERM: u64 = 0x1023;
-        const XFEATURE_XTILEDATA: u64 = 18;
-        let ret: i64;
-        // SAFETY: arch_prctl with integer arguments only; the kernel clobbers rcx and r11.
-        unsafe {
-            asm!(
-                "syscall",
-                inlateout("rax") SYS_ARCH_PRCTL => ret,
-                in("rdi") ARCH_REQ_XCOMP_PERM,
-                in("rsi") XFEATURE_XTILEDATA,
-                lateout("rcx") _,
-                lateout("r11") _,
-                options(nostack),
-            );
-        }
-        if ret == 0 {
-            Ok(())
-        } else {
-            Err(format!("arch_prctl(ARCH_REQ_XCOMP_PERM, XTILEDATA) refused: {}", std::io::Error::from_raw_os_error((-ret) as i32)))
-        }
-    }
-
-    #[cfg(not(target_os = "linux"))]
-    pub fn request_amx_permission() -> Result<(), String> {
-        Err("AMX tile permission is only requested on Linux".into())
-    }
-
-    /// Palette 1 tile configuration: tiles 0–7 all 16 rows × 64 bytes.
-    #[repr(C, align(64))]
-    struct TileConfig {
-        palette: u8,
-        start_row: u8,
-        reserved: [u8; 14],
-        colsb: [u16; 16],
-        rows: [u8; 16],
-    }
+    use crate::model::kernels::amx::TileConfig;
 
     #[repr(C, align(64))]
     struct TileData([u8; 4 * 1024]);
@@ -215,13 +160,12 @@ mod x86 {
     /// 2×2 register-blocked bf16 micro-kernel: per step load 2 A and 2 B tiles, 4 TDPBF16PS.
     ///
     /// # Safety
-    /// The CPU must support AMX-TILE and AMX-BF16 and `request_amx_permission` must have
+    /// The CPU must support AMX-TILE and AMX-BF16 and `kernels::amx::available()` must have
     /// succeeded in this process.
     pub unsafe fn amx_bf16_kernel(iters: u64) {
-        let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
+        let mut cfg = TileConfig::new();
         for t in 0..8 {
-            cfg.colsb[t] = 64;
-            cfg.rows[t] = 16;
+            cfg.set(t, 16, 64);
         }
         // Zero bf16 inputs: the rate of TDPBF16PS does not depend on the values.
         let data = TileData([0; 4 * 1024]);
@@ -286,10 +230,7 @@ pub fn amx_bf16_peak(o: PeakOptions) -> Peak {
     const WHAT: &str = "AMX bf16 micro-kernel (2x2 tiles, TDPBF16PS + TILELOADD from L1)";
     #[cfg(target_arch = "x86_64")]
     {
-        if !x86::cpu_has_amx_bf16() {
-            return Peak::not_measured(WHAT, o.threads, "the CPU reports no AMX-TILE/AMX-BF16");
-        }
-        if let Err(e) = x86::request_amx_permission() {
+        if let Err(e) = crate::model::kernels::amx::available() {
             return Peak::not_measured(WHAT, o.threads, e);
         }
         fn k(n: u64) -> f64 {

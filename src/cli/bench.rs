@@ -1,4 +1,4 @@
-//! `surgscene bench model|server`: performance figures (issue #8). Not tests: nothing here
+//! `surgscene bench model|server|precision`: performance figures (issue #8). Not tests: nothing here
 //! passes or fails on a time; see docs/PERFORMANCE.md for what each number means.
 
 use std::path::PathBuf;
@@ -22,6 +22,30 @@ pub enum What {
     Model(ModelArgs),
     /// Real WebSocket streams against the server on loopback: latency, throughput, drops, RSS.
     Server(ServerArgs),
+    /// Reduced precision against f32 on synthetic frames: share of frames whose labels or
+    /// caption change, probability error, extractor time.
+    Precision(PrecisionArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PrecisionArgs {
+    /// Weights folder (default: the bundled `weights/`).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "bf16")]
+    pub dtype: BenchDtype,
+    /// Frames in all (sequences alternate between the source and target domain).
+    #[arg(long, default_value_t = 200)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 10)]
+    pub frames_per_sequence: usize,
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Seed of the synthetic scenes.
+    #[arg(long, default_value_t = 41)]
+    pub seed: u64,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -121,7 +145,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     match args.what {
         What::Model(a) => model(a),
         What::Server(a) => server(a),
+        What::Precision(a) => precision(a),
     }
+}
+
+fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
+    crate::bench::threads::configure(a.threads)?;
+    if a.frames == 0 {
+        anyhow::bail!("--frames 0: compare at least one frame");
+    }
+    let opts = crate::bench::precision::PrecisionOptions {
+        weights: a.weights,
+        dtype: a.dtype,
+        frames: a.frames,
+        frames_per_sequence: a.frames_per_sequence,
+        seed: a.seed,
+    };
+    let report = crate::bench::precision::run(&opts)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", crate::bench::precision::render_text(&report));
+    }
+    Ok(())
 }
 
 fn seconds(v: f64, flag: &str) -> anyhow::Result<Duration> {

@@ -20,6 +20,12 @@ pub struct Args {
     /// Native weights folder (default: ./weights, else the crate's weights/).
     #[arg(long, env = "SURGSCENE_WEIGHTS")]
     pub weights: Option<PathBuf>,
+    /// Arithmetic of the extractor's convolutions. `bf16`: the CPU's AMX units (bf16
+    /// products, f32 sums; its measured effect on answers is in docs/PERFORMANCE.md), f32
+    /// with a warning where AMX is missing. `auto`: bf16 where AMX is present, else f32.
+    /// `f32`: the reference arithmetic. `GET /v1/model` says which one runs.
+    #[arg(long, env = "SURGSCENE_PRECISION", value_enum, default_value = "auto")]
+    pub precision: PrecisionArg,
     /// Address to listen on (default 127.0.0.1:8080).
     #[arg(long, env = "SURGSCENE_ADDR")]
     pub addr: Option<SocketAddr>,
@@ -118,23 +124,41 @@ impl Args {
 
 pub use crate::model::mtl::default_weights_dir;
 
-/// Load the native weights folder at `dir` on the CPU (or the first CUDA device with `--features cuda`).
-pub fn load_model(dir: &Path) -> anyhow::Result<Arc<dyn FrameModel>> {
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PrecisionArg {
+    Auto,
+    F32,
+    Bf16,
+}
+
+/// Load the native weights folder at `dir` on the CPU (or the first CUDA device with
+/// `--features cuda`), in `precision` where the hardware allows it, else f32 with a warning.
+pub fn load_model(dir: &Path, precision: PrecisionArg) -> anyhow::Result<Arc<dyn FrameModel>> {
     let device = candle_core::Device::Cpu;
-    Ok(Arc::new(crate::model::mtl::MtlModel::load(dir, &device)?))
+    let mut model = crate::model::mtl::MtlModel::load(dir, &device)?;
+    if precision != PrecisionArg::F32 {
+        match model.extractor.set_precision(crate::model::extractor::Precision::Bf16) {
+            Ok(()) => {}
+            Err(e) if precision == PrecisionArg::Bf16 => eprintln!("warning: --precision bf16 unavailable, serving in f32: {e}"),
+            Err(e) => tracing::info!("precision auto: f32 ({e})"),
+        }
+    }
+    Ok(Arc::new(model))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.to_config()?;
     init_logging(cfg.log_format);
     let weights = cfg.weights.clone().unwrap_or_else(default_weights_dir);
-    let model = load_model(&weights).with_context(|| format!("loading the model from {}", weights.display()))?;
+    let model = load_model(&weights, args.precision).with_context(|| format!("loading the model from {}", weights.display()))?;
+    let precision = model.info().precision;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async move {
         let demo_token = if args.demo { first_api_key(&cfg)? } else { None };
         let server = Server::bind(model, cfg).await?;
         let addr = server.local_addr();
         println!("surgscene serving on http://{addr}");
+        println!("extractor precision: {}", precision.as_deref().unwrap_or("f32"));
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let demo = args.demo.then(|| {
             println!("demo source: session {0}; dashboard at http://{1}/?session={0}", demo::DEMO_SESSION, loopback(addr));

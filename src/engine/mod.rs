@@ -162,6 +162,7 @@ mod tests {
                 vocab_size: 0,
                 weights_hash: String::new(),
                 caption_regions: 6,
+                precision: None,
             }
         }
         fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {

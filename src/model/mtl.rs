@@ -200,6 +200,7 @@ impl MtlModel {
             vocab_size: self.config.vocab.len(),
             weights_hash: self.weights_hash.clone(),
             caption_regions: self.config.caption.regions,
+            precision: Some(self.extractor.precision().name().into()),
         }
     }
 }

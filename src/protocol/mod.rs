@@ -76,4 +76,7 @@ pub struct ModelInfo {
     pub weights_hash: String,
     /// Boxes beyond this many still enter the graph, but not the caption (SPEC §9.37).
     pub caption_regions: usize,
+    /// Arithmetic of the extractor's convolutions, `f32` or `bf16` (`serve --precision`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<String>,
 }

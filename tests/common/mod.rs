@@ -88,6 +88,7 @@ impl FrameModel for TestModel {
             vocab_size: 41,
             weights_hash: "0123456789abcdef".into(),
             caption_regions: 6,
+            precision: None,
         }
     }
 

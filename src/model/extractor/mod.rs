@@ -5,6 +5,7 @@
 pub mod cifar_resnet;
 pub mod conv_bn;
 pub mod fast_resnet;
+pub use fast_resnet::Precision;
 pub mod im2col;
 pub mod imagenet_resnet;
 pub mod resize;
@@ -133,6 +134,25 @@ impl Extractor {
         match self {
             Extractor::Crop { fast: Some(_), .. } | Extractor::Frame { fast: Some(_), .. } => ConvBackend::Fast,
             _ => ConvBackend::Candle,
+        }
+    }
+
+    /// Arithmetic of the fast convolutions. `Bf16` needs the fast backend and AMX; where
+    /// either is missing the extractor stays f32 and the error says why (callers that want
+    /// "bf16 if possible" log it and go on: the f32 fallback the issue asks for).
+    pub fn set_precision(&mut self, p: fast_resnet::Precision) -> Result<()> {
+        match self {
+            Extractor::Crop { fast: Some(f), .. } | Extractor::Frame { fast: Some(f), .. } => f.set_precision(p),
+            _ if p == fast_resnet::Precision::F32 => Ok(()),
+            _ => candle_core::bail!("bf16 runs on the fast CPU kernels only (the extractor uses candle's conv2d here)"),
+        }
+    }
+
+    /// The precision eval-mode forwards use now (`F32` on the candle backend).
+    pub fn precision(&self) -> fast_resnet::Precision {
+        match self {
+            Extractor::Crop { fast: Some(f), .. } | Extractor::Frame { fast: Some(f), .. } => f.precision(),
+            _ => fast_resnet::Precision::F32,
         }
     }
 

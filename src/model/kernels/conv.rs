@@ -25,8 +25,10 @@ use super::nhwc::PaddedNhwc;
 /// that one kernel row matches one contiguous run of the NHWC input.
 #[derive(Clone, Debug)]
 pub struct ConvWeights {
-    w: Vec<f32>,
-    bias: Option<Vec<f32>>,
+    pub(super) w: Vec<f32>,
+    pub(super) bias: Option<Vec<f32>>,
+    /// The same weights as AMX bf16 tiles, once `enable_bf16` ran (see `conv_bf16`).
+    pub(super) bf16: Option<super::conv_bf16::Bf16Tiles>,
     pub cin: usize,
     pub cout: usize,
     pub k: usize,
@@ -41,13 +43,13 @@ const MIN_IMPLICIT_CIN: usize = 16;
 
 /// A raw pointer that may cross into rayon tasks; each task writes a disjoint set of pixels.
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
+pub(super) struct SendPtr(pub(super) *mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
 impl SendPtr {
     /// A method (not field access) so closures capture the whole `Send` wrapper.
-    fn at(self, offset: usize) -> *mut f32 {
+    pub(super) fn at(self, offset: usize) -> *mut f32 {
         self.0.wrapping_add(offset)
     }
 }
@@ -74,7 +76,7 @@ impl ConvWeights {
             }
             None => None,
         };
-        Ok(Self { w, bias, cin, cout, k, stride, padding })
+        Ok(Self { w, bias, bf16: None, cin, cout, k, stride, padding })
     }
 
     /// Output size for an `h × w` input.
@@ -96,6 +98,17 @@ impl ConvWeights {
 
     /// `act(conv(x) + bias + residual)` into a new map with `out_pad` zero border pixels.
     pub fn forward(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
+        let mut out = self.output_for(x, ep, out_pad)?;
+        if self.uses_implicit(x, out_pad) {
+            self.forward_implicit(x, ep, &mut out);
+        } else {
+            self.forward_im2col(x, ep, &mut out);
+        }
+        Ok(out)
+    }
+
+    /// Check `x` and the residual against the weights and allocate the (zero) output map.
+    pub(super) fn output_for(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
         if x.c != self.cin {
             bail!("fast conv: input has {} channels, the weights expect {}", x.c, self.cin);
         }
@@ -103,7 +116,7 @@ impl ConvWeights {
             bail!("fast conv: input border {} is narrower than the conv padding {}", x.pad, self.padding);
         }
         let (oh, ow) = self.out_size(x.h, x.w)?;
-        let mut out = PaddedNhwc::zeros(x.batch, oh, ow, self.cout, out_pad);
+        let out = PaddedNhwc::zeros(x.batch, oh, ow, self.cout, out_pad);
         if let Some(r) = ep.residual {
             if !r.same_geometry(&out) {
                 bail!(
@@ -111,11 +124,6 @@ impl ConvWeights {
                     r.batch, r.h, r.w, r.c, r.pad, out.batch, out.h, out.w, out.c, out.pad
                 );
             }
-        }
-        if self.uses_implicit(x, out_pad) {
-            self.forward_implicit(x, ep, &mut out);
-        } else {
-            self.forward_im2col(x, ep, &mut out);
         }
         Ok(out)
     }

@@ -4,7 +4,9 @@
 //! last, so no stage copies or re-pads its input. Checked against candle's conv2d in
 //! `tests/fast_kernels.rs`; training keeps the candle path (it needs autograd).
 
+pub mod amx;
 pub mod conv;
+pub mod conv_bf16;
 pub mod depthwise;
 pub mod epilogue;
 pub mod nhwc;
@@ -12,6 +14,7 @@ pub mod pool;
 pub mod simd;
 
 pub use conv::ConvWeights;
+pub use conv_bf16::Bf16Map;
 pub use depthwise::DepthwiseWeights;
 pub use epilogue::Epilogue;
 pub use nhwc::PaddedNhwc;

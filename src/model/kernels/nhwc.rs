@@ -18,9 +18,19 @@ pub struct PaddedNhwc {
 }
 
 impl PaddedNhwc {
+    /// Zero-filled on all threads: `vec![0.0; n]` memsets recycled heap memory on one thread,
+    /// which for a multi-MB map cost as much as the conv that fills it (perf, issue #8).
     pub fn zeros(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
         let len = batch * (h + 2 * pad) * (w + 2 * pad) * c;
-        Self { data: vec![0.0; len], batch, h, w, c, pad }
+        let mut data: Vec<f32> = Vec::with_capacity(len);
+        data.spare_capacity_mut()[..len].par_chunks_mut(1 << 15).for_each(|chunk| {
+            for v in chunk {
+                v.write(0.0);
+            }
+        });
+        // SAFETY: all `len` elements were initialised just above.
+        unsafe { data.set_len(len) };
+        Self { data, batch, h, w, c, pad }
     }
 
     /// Padded height.

@@ -1,0 +1,87 @@
+//! Per-layer speed of the fast convolutions, f32 (`gemm`) vs bf16 (AMX), on the shapes of the
+//! ImageNet ResNet18 trunk at a given frame size (paper widths): where the extractor's time
+//! goes, layer by layer (issue #8). Random weights; the bf16 column is the conv alone, the
+//! rounding of its input map to bf16 is its own column (the total adds it, as the trunk does).
+//!
+//! ```text
+//! RAYON_NUM_THREADS=2 cargo run --release --example conv_layers -- [W H] [iters]
+//! ```
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use surgscene::model::kernels::{amx, Bf16Map, ConvWeights, Epilogue, PaddedNhwc};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<usize> = std::env::args().skip(1).map(|a| a.parse()).collect::<Result<_, _>>()?;
+    let (w, h) = (args.first().copied().unwrap_or(640), args.get(1).copied().unwrap_or(512));
+    let iters = args.get(2).copied().unwrap_or(7);
+    let bf16 = amx::available();
+    if let Err(why) = &bf16 {
+        eprintln!("bf16 column skipped: {why}");
+    }
+    // (name, cin, cout, k, stride, pad, input h, input w, count in the trunk)
+    let (h2, w2) = (h / 2, w / 2);
+    let (h4, w4) = (h / 4, w / 4);
+    let layers = [
+        ("stem 7x7/2", 3, 64, 7, 2, 3, h, w, 1),
+        ("l1 3x3/1", 64, 64, 3, 1, 1, h4, w4, 4),
+        ("l2 3x3/2", 64, 128, 3, 2, 1, h4, w4, 1),
+        ("l2 1x1/2", 64, 128, 1, 2, 0, h4, w4, 1),
+        ("l2 3x3/1", 128, 128, 3, 1, 1, h4 / 2, w4 / 2, 3),
+        ("l3 3x3/2", 128, 256, 3, 2, 1, h4 / 2, w4 / 2, 1),
+        ("l3 1x1/2", 128, 256, 1, 2, 0, h4 / 2, w4 / 2, 1),
+        ("l3 3x3/1", 256, 256, 3, 1, 1, h4 / 4, w4 / 4, 3),
+        ("l4 3x3/2", 256, 512, 3, 2, 1, h4 / 4, w4 / 4, 1),
+        ("l4 1x1/2", 256, 512, 1, 2, 0, h4 / 4, w4 / 4, 1),
+        ("l4 3x3/1", 512, 512, 3, 1, 1, h4 / 8, w4 / 8, 3),
+    ];
+    let _ = (h2, w2);
+    println!("{w}x{h}, {} threads, median of {iters}", rayon::current_num_threads());
+    println!("{:<12} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "layer", "count", "GFLOP", "f32 ms", "bf16 ms", "f32 GF/s", "bf16 GF/s", "round ms");
+    let (mut tot32, mut tot16, mut totg) = (0.0, 0.0, 0.0);
+    for (name, cin, cout, k, s, p, ih, iw, count) in layers {
+        let x = Tensor::randn(0f32, 1f32, (1, cin, ih, iw), &Device::Cpu)?;
+        let wt = Tensor::randn(0f32, 0.1f32, (cout, cin, k, k), &Device::Cpu)?;
+        let b = Tensor::zeros(cout, candle_core::DType::F32, &Device::Cpu)?;
+        let xin = PaddedNhwc::from_nchw(&x, p.max(1))?;
+        let mut conv = ConvWeights::from_oihw(&wt, Some(&b), s, p)?;
+        let (oh, ow) = conv.out_size(ih, iw)?;
+        let gflop = 2.0 * (oh * ow * cout * cin * k * k) as f64 / 1e9;
+        let ep = Epilogue { residual: None, relu: true };
+        let t32 = median((0..iters).map(|_| {
+            let t = Instant::now();
+            std::hint::black_box(conv.forward(&xin, ep, 1).unwrap());
+            t.elapsed().as_secs_f64() * 1e3
+        }).collect());
+        let mut round_ms = f64::NAN;
+        let t16 = if bf16.is_ok() {
+            conv.enable_bf16()?;
+            let xb = Bf16Map::from_f32(&xin);
+            round_ms = median((0..iters).map(|_| {
+                let t = Instant::now();
+                std::hint::black_box(Bf16Map::from_f32(&xin));
+                t.elapsed().as_secs_f64() * 1e3
+            }).collect());
+            median((0..iters).map(|_| {
+                let t = Instant::now();
+                std::hint::black_box(conv.forward_bf16(&xin, &xb, ep, 1).unwrap());
+                t.elapsed().as_secs_f64() * 1e3
+            }).collect())
+        } else {
+            f64::NAN
+        };
+        println!("{name:<12} {count:>6} {gflop:>9.3} {t32:>9.2} {t16:>9.2} {:>9.1} {:>9.1} {round_ms:>9.2}", gflop / t32 * 1e3, gflop / t16 * 1e3);
+        tot16 += round_ms * count as f64;
+        tot32 += t32 * count as f64;
+        tot16 += t16 * count as f64;
+        totg += gflop * count as f64;
+    }
+    println!("{:<12} {:>6} {totg:>9.3} {tot32:>9.2} {tot16:>9.2} {:>9.1} {:>9.1}", "all convs", "", totg / tot32 * 1e3, totg / tot16 * 1e3);
+    Ok(())
+}

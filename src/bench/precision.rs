@@ -1,0 +1,168 @@
+//! What reduced precision costs in answers (issue #8: "state the measured error and the share
+//! of frames whose labels or caption change, which must stay ≤ 1%"): the same model loaded
+//! twice, f32 and bf16, on the same synthetic surgical frames (both domains, boxes from the
+//! generator's ground truth), compared answer by answer.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use candle_core::Device;
+use serde::Serialize;
+
+use super::model::{apply_dtype, BenchDtype};
+use crate::data::synth::{Domain, SequenceRenderer, SynthConfig};
+use crate::model::mtl::{default_weights_dir, MtlModel};
+use crate::protocol::{BoxInput, Report};
+
+#[derive(Debug, Clone)]
+pub struct PrecisionOptions {
+    pub weights: Option<PathBuf>,
+    pub dtype: BenchDtype,
+    /// Frames in all, split over sequences of both domains.
+    pub frames: usize,
+    pub frames_per_sequence: usize,
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PrecisionReport {
+    pub weights: String,
+    pub dtype: BenchDtype,
+    pub frames: usize,
+    pub edges: usize,
+    /// Frames whose interaction label on some edge differs from f32.
+    pub frames_label_changed: usize,
+    /// Frames whose caption differs from f32.
+    pub frames_caption_changed: usize,
+    /// Frames with either change, and their share of all frames.
+    pub frames_changed: usize,
+    pub share_changed: f64,
+    /// Largest |p_bf16 − p_f32| over all edges and the 13 interaction probabilities.
+    pub max_prob_diff: f32,
+    pub mean_prob_diff: f32,
+    /// Median extractor ms per frame in each precision (same frames, alternating).
+    pub extractor_ms_f32: f64,
+    pub extractor_ms_reduced: f64,
+    /// First few frames that changed: (domain, sequence, frame, what).
+    pub examples: Vec<String>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    v[v.len() / 2]
+}
+
+pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
+    if o.dtype == BenchDtype::F32 {
+        anyhow::bail!("--dtype f32: compare a reduced precision (bf16) against f32");
+    }
+    let dir = o.weights.clone().unwrap_or_else(default_weights_dir);
+    let device = Device::Cpu;
+    let load = || MtlModel::load(&dir, &device).with_context(|| format!("loading the model from {}", dir.display()));
+    let reference = load()?;
+    let mut reduced = load()?;
+    apply_dtype(&mut reduced, o.dtype)?;
+
+    let per_seq = o.frames_per_sequence.max(1);
+    let mut r = PrecisionReport {
+        weights: dir.display().to_string(),
+        dtype: o.dtype,
+        frames: 0,
+        edges: 0,
+        frames_label_changed: 0,
+        frames_caption_changed: 0,
+        frames_changed: 0,
+        share_changed: 0.0,
+        max_prob_diff: 0.0,
+        mean_prob_diff: 0.0,
+        extractor_ms_f32: 0.0,
+        extractor_ms_reduced: 0.0,
+        examples: vec![],
+    };
+    let (mut prob_sum, mut prob_n) = (0f64, 0usize);
+    let (mut ms32, mut ms16) = (vec![], vec![]);
+    let mut seq = 0u32;
+    while r.frames < o.frames {
+        let domain = if seq % 2 == 0 { Domain::Source } else { Domain::Target };
+        let mut cfg = SynthConfig::new(domain, o.seed);
+        // The camera size the default model was trained on is irrelevant to the comparison;
+        // a smaller canvas keeps rendering cheap.
+        (cfg.width, cfg.height) = (640, 512);
+        let renderer = SequenceRenderer::new(&cfg, seq, per_seq);
+        for t in 0..per_seq.min(o.frames - r.frames) {
+            let f = renderer.frame(t);
+            let boxes: Vec<BoxInput> = f
+                .objects
+                .iter()
+                .map(|a| BoxInput {
+                    label: reference.config.node_classes[a.class].clone(),
+                    bbox: [a.bbox[0] as f64, a.bbox[1] as f64, a.bbox[2] as f64, a.bbox[3] as f64],
+                })
+                .collect();
+            let a = reference.infer(&f.image, &boxes)?;
+            let b = reduced.infer(&f.image, &boxes)?;
+            ms32.push(a.timings_ms.get("extractor").copied().unwrap_or(f64::NAN));
+            ms16.push(b.timings_ms.get("extractor").copied().unwrap_or(f64::NAN));
+            let what = compare(&a, &b, &mut r, &mut prob_sum, &mut prob_n);
+            if let Some(w) = what {
+                if r.examples.len() < 10 {
+                    r.examples.push(format!("{domain:?} seq {seq} frame {t}: {w}"));
+                }
+            }
+            r.frames += 1;
+        }
+        seq += 1;
+    }
+    r.share_changed = r.frames_changed as f64 / r.frames.max(1) as f64;
+    r.mean_prob_diff = if prob_n == 0 { 0.0 } else { (prob_sum / prob_n as f64) as f32 };
+    r.extractor_ms_f32 = median(ms32);
+    r.extractor_ms_reduced = median(ms16);
+    Ok(r)
+}
+
+/// Tally one frame; `Some(what changed)` if its labels or caption did.
+fn compare(a: &Report, b: &Report, r: &mut PrecisionReport, prob_sum: &mut f64, prob_n: &mut usize) -> Option<String> {
+    let mut changed = vec![];
+    let labels_differ = a.edges.len() != b.edges.len() || a.edges.iter().zip(&b.edges).any(|(x, y)| x.label != y.label);
+    for (x, y) in a.edges.iter().zip(&b.edges) {
+        for (p, q) in x.scores.iter().zip(&y.scores) {
+            let d = (p - q).abs();
+            r.max_prob_diff = r.max_prob_diff.max(d);
+            *prob_sum += d as f64;
+            *prob_n += 1;
+        }
+    }
+    r.edges += a.edges.len();
+    if labels_differ {
+        r.frames_label_changed += 1;
+        let l = |rep: &Report| rep.edges.iter().map(|e| e.label.as_str()).collect::<Vec<_>>().join(",");
+        changed.push(format!("labels {} → {}", l(a), l(b)));
+    }
+    if a.caption != b.caption {
+        r.frames_caption_changed += 1;
+        changed.push(format!("caption {:?} → {:?}", a.caption, b.caption));
+    }
+    if changed.is_empty() {
+        None
+    } else {
+        r.frames_changed += 1;
+        Some(changed.join("; "))
+    }
+}
+
+pub fn render_text(r: &PrecisionReport) -> String {
+    let pct = |n: usize| 100.0 * n as f64 / r.frames.max(1) as f64;
+    let mut s = format!("{:?} vs f32 on {} synthetic frames ({} edges), weights {}\n", r.dtype, r.frames, r.edges, r.weights);
+    s += &format!("frames with a changed label:   {:>5} ({:.2}%)\n", r.frames_label_changed, pct(r.frames_label_changed));
+    s += &format!("frames with a changed caption: {:>5} ({:.2}%)\n", r.frames_caption_changed, pct(r.frames_caption_changed));
+    s += &format!("frames changed (either):       {:>5} ({:.2}%)\n", r.frames_changed, 100.0 * r.share_changed);
+    s += &format!("interaction probabilities: max |Δp| {:.2e}, mean |Δp| {:.2e}\n", r.max_prob_diff, r.mean_prob_diff);
+    s += &format!("extractor median: f32 {:.2} ms, {:?} {:.2} ms\n", r.extractor_ms_f32, r.dtype, r.extractor_ms_reduced);
+    for e in &r.examples {
+        s += &format!("  changed: {e}\n");
+    }
+    s
+}
