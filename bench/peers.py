@@ -7,6 +7,7 @@ extractor is exported to ONNX from it, and the SAME input (the tensor surgscene'
 preprocessing produced, saved by `surgscene bench model --save-io`) is run by:
 
   surgscene    `surgscene bench model --json --samples` (its `extractor` / `heads` / `model_total` stages)
+  surgscene-bf16  the same with `--dtype bf16` (AMX bf16 convolutions; extractor stage only)
   torch        PyTorch eager, f32 (the reference model as written: BN unfolded, NCHW)
   ort          ONNX Runtime, CPU EP, f32, all graph optimisations
   ov-f32       OpenVINO CPU, INFERENCE_PRECISION_HINT=f32
@@ -60,7 +61,7 @@ WORKLOADS = {
     "frame640": ("frame", ["--variant", "frame", "--size", "640x512"], 6, "frame variant, 640x512 trunk"),
     "frame1280": ("frame", ["--variant", "frame", "--size", "1280x1024"], 6, "frame variant, 1280x1024 trunk"),
 }
-ENGINES = ["surgscene", "torch", "ort", "ov-f32", "ov-bf16"]
+ENGINES = ["surgscene", "surgscene-bf16", "torch", "ort", "ov-f32", "ov-bf16"]
 
 
 def log(*a):
@@ -238,6 +239,15 @@ def main():
                     req.infer({0: xn})
                     return req.get_output_tensor(0).data
                 runners[name] = run_ov
+        first_bf16 = None
+        if "surgscene-bf16" in engines:
+            # surgscene's AMX bf16 path (`--dtype bf16`): its own first run saves its features.
+            bf16_io = args.workdir / f"{wl}-io-bf16.safetensors"
+            first_bf16, _ = surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters, args.surgscene_warmup,
+                                          ["--no-peaks", "--samples", "--dtype", "bf16", "--save-io", str(bf16_io)])
+            checks["surgscene-bf16"] = diff(feats_ref, load_file(str(bf16_io))["features"].numpy())
+            log(f"  surgscene-bf16: max |diff| vs surgscene f32 {checks['surgscene-bf16']['max_abs']:.3g} "
+                f"({checks['surgscene-bf16']['max_rel_to_max']:.2e} of max)")
         for name, fn in runners.items():
             checks[name] = diff(feats_ref, to_features(np.array(fn())))
             log(f"  {name}: max |diff| vs surgscene {checks[name]['max_abs']:.3g} ({checks[name]['max_rel_to_max']:.2e} of max)")
@@ -281,6 +291,11 @@ def main():
                     samples["surgscene"] += js["samples"]["extractor"]
                     samples["surgscene-heads"] += js["samples"]["heads"]
                     samples["surgscene-whole"] += js["samples"]["model_total"]
+                elif e == "surgscene-bf16":
+                    js = first_bf16 if r == 0 else surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters,
+                                                                 args.surgscene_warmup,
+                                                                 ["--no-peaks", "--samples", "--dtype", "bf16"])[0]
+                    samples["surgscene-bf16"] += js["samples"]["extractor"]
                 elif e in runners:
                     samples[e] += timed(runners[e], args.iters)
                     if e == "torch" and torch_heads is not None:
@@ -329,8 +344,8 @@ def render_md(o):
         "",
         "## Extractor (same weights, same input tensor)",
         "",
-        "| workload | GFLOP | surgscene | PyTorch eager | ORT f32 | OpenVINO f32 | OpenVINO bf16 | surgscene / best f32 peer | surgscene / OV bf16 | surgscene GFLOP/s (% FMA peak) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| workload | GFLOP | surgscene f32 | surgscene bf16 | PyTorch eager | ORT f32 | OpenVINO f32 | OpenVINO bf16 | surgscene f32 / best f32 peer | surgscene bf16 / OV bf16 | surgscene f32 GFLOP/s (% FMA peak) | surgscene bf16 GFLOP/s (% AMX peak) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for wl, r in o["workloads"].items():
         m = r["medians_ms"]
@@ -338,11 +353,14 @@ def render_md(o):
         best = min(peers) if peers else None
         s = m.get("surgscene")
         ratio = f"{s / best:.2f}×" if s and best else "—"
-        rbf = f"{s / m['ov-bf16']:.2f}×" if s and "ov-bf16" in m else "—"
+        sb = m.get("surgscene-bf16")
+        rbf = f"{sb / m['ov-bf16']:.2f}×" if sb and "ov-bf16" in m else "—"
         gf = r["gflop"] / (s / 1e3) if s else None
         pct = f" ({100 * gf / p['fp32_fma']:.0f}%)" if gf and p.get("fp32_fma") else ""
-        lines.append(f"| {r['title']} | {r['gflop']:.1f} | {fmt(s)} | {fmt(m.get('torch'))} | {fmt(m.get('ort'))} | "
-                     f"{fmt(m.get('ov-f32'))} | {fmt(m.get('ov-bf16'))} | {ratio} | {rbf} | {fmt(gf)}{pct} |")
+        gfb = r["gflop"] / (sb / 1e3) if sb else None
+        pctb = f" ({100 * gfb / p['amx_bf16']:.0f}%)" if gfb and p.get("amx_bf16") else ""
+        lines.append(f"| {r['title']} | {r['gflop']:.1f} | {fmt(s)} | {fmt(sb)} | {fmt(m.get('torch'))} | {fmt(m.get('ort'))} | "
+                     f"{fmt(m.get('ov-f32'))} | {fmt(m.get('ov-bf16'))} | {ratio} | {rbf} | {fmt(gf)}{pct} | {fmt(gfb)}{pctb} |")
     lines += ["", "## Heads (caption encoder + beam search + graph) and the whole frame (crop/resize + extractor + heads), vs PyTorch eager", "",
               "The PyTorch side is the reference implementation of tests/reference/ (written for exactness: a "
               "Python loop per beam step and per graph node), so these ratios compare against an unoptimised "

@@ -39,6 +39,7 @@ cd "$WORK"
 get_has /healthz '"ok"'
 get_has /readyz '"ready"'
 get_has /v1/model '"node_classes"'
+get_has /v1/model '"precision":"\(f32\|bf16\)"'
 get_has /openapi.json '"openapi"'
 
 # The README examples, as written.
