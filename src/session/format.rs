@@ -1,6 +1,6 @@
 //! Small text helpers both renderers share: times, counts, escaping.
 
-use super::report::{FrameCounts, SessionReport};
+use super::report::{FrameCounts, SessionReport, Span};
 
 /// `75.25` s → `1:15.25`; under a minute `9.50 s`.
 pub fn clock_time(s: f64) -> String {
@@ -9,6 +9,11 @@ pub fn clock_time(s: f64) -> String {
     }
     let m = (s / 60.0).floor();
     format!("{}:{:05.2}", m as u64, s - m * 60.0)
+}
+
+/// An instrument's on-screen spans: `0.00 s–4.50 s, 1:02.00–1:10.25`.
+pub fn spans(spans: &[Span]) -> String {
+    spans.iter().map(|s| format!("{}–{}", clock_time(s.start_s), clock_time(s.end_s))).collect::<Vec<_>>().join(", ")
 }
 
 /// `300 seen · 290 processed · 8 dropped (superseded 8) · 2 rejected (invalid_image 2)`.

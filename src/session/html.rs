@@ -6,7 +6,7 @@
 use std::collections::BTreeSet;
 use std::fmt::Write;
 
-use super::format::{clock, clock_time, frame_counts, html_escape as esc, label, model, smoothing};
+use super::format::{clock, clock_time, frame_counts, html_escape as esc, label, model, smoothing, spans};
 use super::report::{SessionReport, Span};
 use crate::labels;
 
@@ -104,14 +104,13 @@ pub fn html(r: &SessionReport) -> String {
     } else {
         let _ = writeln!(o, "<table><tr><th>Instrument</th><th>On screen</th><th>Frames</th><th>Spans</th></tr>");
         for u in &t.instruments {
-            let spans: Vec<String> = u.spans.iter().map(|s| format!("{}–{}", clock_time(s.start_s), clock_time(s.end_s))).collect();
             let _ = writeln!(
                 o,
                 "<tr><td>{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td>{}</td></tr>",
                 esc(&label(&u.instrument)),
                 clock_time(u.on_screen_s),
                 u.frames,
-                esc(&spans.join(", "))
+                esc(&spans(&u.spans))
             );
         }
         let _ = writeln!(o, "</table>");

@@ -3,7 +3,7 @@
 
 use std::fmt::Write;
 
-use super::format::{clock, clock_time, frame_counts, label, md_cell, model, smoothing};
+use super::format::{clock, clock_time, frame_counts, label, md_cell, model, smoothing, spans};
 use super::report::SessionReport;
 
 pub fn markdown(r: &SessionReport) -> String {
@@ -54,14 +54,13 @@ pub fn markdown(r: &SessionReport) -> String {
         let _ = writeln!(o, "| Instrument | On screen | Frames | Spans |");
         let _ = writeln!(o, "|---|---|---|---|");
         for u in &r.timeline.instruments {
-            let spans: Vec<String> = u.spans.iter().map(|s| format!("{}–{}", clock_time(s.start_s), clock_time(s.end_s))).collect();
             let _ = writeln!(
                 o,
                 "| {} | {} | {} | {} |",
                 md_cell(&label(&u.instrument)),
                 clock_time(u.on_screen_s),
                 u.frames,
-                md_cell(&spans.join(", "))
+                md_cell(&spans(&u.spans))
             );
         }
     }
