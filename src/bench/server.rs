@@ -26,6 +26,9 @@ use super::stats::{format_ms, Summary};
 pub const MAX_STREAMS: usize = 64;
 pub const MAX_FPS: f64 = 240.0;
 pub const MAX_DURATION: Duration = Duration::from_secs(3600);
+/// Frames sent (all streams together) at which RSS is sampled: the memory target compares
+/// 1,000 with 10,000.
+pub const RSS_MILESTONES: [usize; 5] = [1_000, 2_000, 5_000, 10_000, 20_000];
 
 #[derive(Debug, Clone)]
 pub struct ServerBenchOptions {
@@ -48,6 +51,38 @@ pub struct ServerBenchOptions {
     pub distinct_frames: usize,
     pub threads: usize,
     pub seed: u64,
+    /// Where the in-process server keeps its session log (each stream is a named session,
+    /// so every answer is stored).
+    pub sessions: SessionStore,
+}
+
+/// The in-process server's session log.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SessionStore {
+    /// SQLite in memory: grows with every stored frame (the server's no-`--data-dir` mode).
+    Memory,
+    /// A fresh temporary folder, removed after the benchmark.
+    TempFolder,
+    Folder(PathBuf),
+}
+
+impl SessionStore {
+    fn describe(&self) -> String {
+        match self {
+            SessionStore::Memory => "memory".into(),
+            SessionStore::TempFolder => "temporary folder".into(),
+            SessionStore::Folder(p) => p.display().to_string(),
+        }
+    }
+}
+
+/// Removes the temporary session folder when the benchmark ends.
+struct TempDir(PathBuf);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// One run: `streams` concurrent streams for `duration_s`.
@@ -75,15 +110,21 @@ pub struct StreamRun {
     pub model: Option<Summary>,
     /// End to end minus model: decode + queue + transport + serialisation (ms).
     pub overhead: Option<Summary>,
-    /// Server-side decode and queue wait (from the report's timings).
+    /// Server-side decode, preprocessing (model input built ahead of the model) and queue wait
+    /// (from the report's timings).
     pub decode: Option<Summary>,
+    pub preprocess: Option<Summary>,
     pub queue: Option<Summary>,
-    /// End to end minus (model + decode + queue): sockets, JSON, scheduling.
+    /// End to end minus (model + decode + preprocess + queue): sockets, JSON, session store,
+    /// scheduling.
     pub transport: Option<Summary>,
     pub rss_start_bytes: Option<u64>,
     pub rss_end_bytes: Option<u64>,
     /// (seconds since start, reports so far, RSS bytes), once a second.
     pub rss_timeline: Vec<(f64, usize, u64)>,
+    /// (frames sent so far, all streams, RSS bytes) when the count reached each of
+    /// `RSS_MILESTONES` (in-process only).
+    pub rss_at_sent: Vec<(usize, u64)>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -101,6 +142,8 @@ pub struct ServerBenchReport {
     pub boxes: usize,
     /// RSS of this process after loading the model and starting the server (in-process only).
     pub rss_after_start_bytes: Option<u64>,
+    /// The in-process server's session log: `memory`, `temporary folder` or its path.
+    pub sessions: Option<String>,
     pub runs: Vec<StreamRun>,
 }
 
@@ -153,6 +196,7 @@ struct StreamResult {
     latency: Vec<f64>,
     model: Vec<f64>,
     decode: Vec<f64>,
+    preprocess: Vec<f64>,
     queue: Vec<f64>,
     dropped: BTreeMap<String, usize>,
     errors: usize,
@@ -196,6 +240,7 @@ async fn run_stream(
     end: Instant,
     drain: Duration,
     reports_total: Arc<AtomicUsize>,
+    milestones: Arc<Milestones>,
 ) -> anyhow::Result<StreamResult> {
     let (mut tx, mut rx) = ws.split();
     let sent_at: Arc<Mutex<Vec<Instant>>> = Arc::default();
@@ -220,6 +265,7 @@ async fn run_stream(
                     tx.send(Message::Binary(f.encoded.clone().into())).await?;
                     seq += 1;
                     sent_count.store(seq, Ordering::Release);
+                    milestones.sent_one();
                 }
                 Ok(())
             }
@@ -254,6 +300,7 @@ async fn run_stream(
                 let timing = |k: &str| v["timings_ms"][k].as_f64().unwrap_or(f64::NAN);
                 r.model.push(timing("model_total"));
                 r.decode.push(timing("decode"));
+                r.preprocess.push(timing("preprocess"));
                 r.queue.push(timing("queue"));
                 reports_total.fetch_add(1, Ordering::Relaxed);
             }
@@ -274,6 +321,24 @@ async fn run_stream(
     Ok(r)
 }
 
+/// Samples RSS when the frames sent by all streams together reach each of `RSS_MILESTONES`.
+struct Milestones {
+    sent: AtomicUsize,
+    sample: bool,
+    taken: Mutex<Vec<(usize, u64)>>,
+}
+
+impl Milestones {
+    fn sent_one(&self) {
+        let n = self.sent.fetch_add(1, Ordering::Relaxed) + 1;
+        if self.sample && RSS_MILESTONES.contains(&n) {
+            if let Some(r) = super::rss::read() {
+                self.taken.lock().expect("milestones").push((n, r.current_bytes));
+            }
+        }
+    }
+}
+
 /// One run of `n` streams.
 async fn run_streams(url: &str, n: usize, frames: Arc<Vec<BenchFrame>>, o: &ServerBenchOptions, in_process: bool) -> anyhow::Result<StreamRun> {
     let mut sockets = Vec::with_capacity(n);
@@ -285,12 +350,13 @@ async fn run_streams(url: &str, n: usize, frames: Arc<Vec<BenchFrame>>, o: &Serv
     let start = Instant::now();
     let end = start + o.duration;
     let answered_total = Arc::new(AtomicUsize::new(0));
+    let milestones = Arc::new(Milestones { sent: AtomicUsize::new(0), sample: in_process, taken: Mutex::default() });
     let tasks: Vec<_> = sockets
         .into_iter()
         .map(|ws| {
-            let frames = frames.clone();
+            let (frames, milestones) = (frames.clone(), milestones.clone());
             let (fps, drain, total) = (o.fps, o.drain, answered_total.clone());
-            tokio::spawn(async move { run_stream(ws, frames, fps, end, drain, total).await })
+            tokio::spawn(async move { run_stream(ws, frames, fps, end, drain, total, milestones).await })
         })
         .collect();
     // RSS once a second while the streams run, with the number of reports so far.
@@ -316,7 +382,9 @@ async fn run_streams(url: &str, n: usize, frames: Arc<Vec<BenchFrame>>, o: &Serv
     }
     sampler.abort();
     let timeline = if in_process { sampler.await.unwrap_or_default() } else { Vec::new() };
-    Ok(summarise(n, o, &results, start, rss_start, rss(), timeline))
+    let mut run = summarise(n, o, &results, start, rss_start, rss(), timeline);
+    run.rss_at_sent = std::mem::take(&mut *milestones.taken.lock().expect("milestones"));
+    Ok(run)
 }
 
 fn summarise(
@@ -332,9 +400,13 @@ fn summarise(
     let latency = all(|r| &r.latency);
     let model = all(|r| &r.model);
     let decode = all(|r| &r.decode);
+    let preprocess = all(|r| &r.preprocess);
     let queue = all(|r| &r.queue);
     let overhead: Vec<f64> = latency.iter().zip(&model).map(|(l, m)| l - m).collect();
-    let transport: Vec<f64> = overhead.iter().zip(decode.iter().zip(&queue)).map(|(o, (d, q))| o - d - q).collect();
+    // A server without the `preprocess` timing (older builds) counts it as 0.
+    let transport: Vec<f64> = (0..overhead.len())
+        .map(|i| overhead[i] - decode[i] - queue[i] - if preprocess[i].is_nan() { 0.0 } else { preprocess[i] })
+        .collect();
     let sent: usize = results.iter().map(|r| r.sent).sum();
     let reports = latency.len();
     let mut dropped = BTreeMap::new();
@@ -365,11 +437,13 @@ fn summarise(
         model: Summary::of(&model),
         overhead: Summary::of(&overhead),
         decode: Summary::of(&decode),
+        preprocess: Summary::of(&preprocess),
         queue: Summary::of(&queue),
         transport: Summary::of(&transport),
         rss_start_bytes: rss_start,
         rss_end_bytes: rss_end,
         rss_timeline,
+        rss_at_sent: Vec::new(),
     }
 }
 
@@ -382,6 +456,7 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
         let model_info: Value;
         let mut rss_after_start = None;
         let mut server_handle = None;
+        let mut temp_dir: Option<TempDir> = None;
         let (url, target) = match &o.server {
             Some(given) => {
                 node_classes = crate::labels::NODE_CLASSES.iter().map(|s| s.to_string()).collect();
@@ -395,7 +470,17 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
                 node_classes = model.config.node_classes.clone();
                 model_info = json!({"name": model.config.name, "weights": dir.display().to_string(), "weights_hash": model.weights_hash,
                     "variant": model.info().variant, "input": model.config.extractor.frame_size});
-                let cfg = crate::server::ServerConfig { addr: "127.0.0.1:0".parse().expect("loopback"), ..Default::default() };
+                let data_dir = match &o.sessions {
+                    SessionStore::Memory => None,
+                    SessionStore::Folder(p) => Some(p.clone()),
+                    SessionStore::TempFolder => {
+                        let p = std::env::temp_dir().join(format!("surgscene-bench-{}-{}", std::process::id(), o.seed));
+                        std::fs::create_dir_all(&p).with_context(|| format!("creating {}", p.display()))?;
+                        temp_dir = Some(TempDir(p.clone()));
+                        Some(p)
+                    }
+                };
+                let cfg = crate::server::ServerConfig { addr: "127.0.0.1:0".parse().expect("loopback"), data_dir, ..Default::default() };
                 let server = crate::server::Server::bind(Arc::new(model), cfg).await?;
                 let addr = server.local_addr();
                 let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -420,6 +505,7 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
             let _ = stop.send(());
             handle.await.context("server task")??;
         }
+        drop(temp_dir);
         Ok(ServerBenchReport {
             bench: "server",
             surgscene_version: env!("CARGO_PKG_VERSION"),
@@ -432,6 +518,7 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
             encoded_bytes,
             boxes: o.boxes,
             rss_after_start_bytes: rss_after_start,
+            sessions: o.server.is_none().then(|| o.sessions.describe()),
             runs,
         })
     })
@@ -441,8 +528,17 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
 pub fn render_text(r: &ServerBenchReport) -> String {
     let mb = |b: Option<u64>| b.map(|v| format!("{:.1} MiB", super::rss::mib(v))).unwrap_or_else(|| "n/a".into());
     let mut s = format!(
-        "surgscene bench server: {} | {} | threads {} | frame {}x{} {:?} ({} bytes), {} boxes | RSS after start {}\n",
-        r.target, r.cpu, r.threads, r.frame[0], r.frame[1], r.encoding, r.encoded_bytes, r.boxes, mb(r.rss_after_start_bytes)
+        "surgscene bench server: {} | {} | threads {} | frame {}x{} {:?} ({} bytes), {} boxes | RSS after start {} | sessions {}\n",
+        r.target,
+        r.cpu,
+        r.threads,
+        r.frame[0],
+        r.frame[1],
+        r.encoding,
+        r.encoded_bytes,
+        r.boxes,
+        mb(r.rss_after_start_bytes),
+        r.sessions.as_deref().unwrap_or("n/a")
     );
     let q = |x: &Option<Summary>| match x {
         Some(v) => format!("p50 {} p95 {} p99 {} max {}", format_ms(v.p50), format_ms(v.p95), format_ms(v.p99), format_ms(v.max)),
@@ -457,11 +553,21 @@ pub fn render_text(r: &ServerBenchReport) -> String {
         s += &format!("  end to end (ms)  {}\n", q(&run.latency));
         s += &format!("  model (ms)       {}\n", q(&run.model));
         s += &format!("  overhead (ms)    {}   (end to end − model)\n", q(&run.overhead));
-        s += &format!("    decode         {}\n    queue          {}\n    transport      {}\n", q(&run.decode), q(&run.queue), q(&run.transport));
+        s += &format!(
+            "    decode         {}\n    preprocess     {}\n    queue          {}\n    transport      {}\n",
+            q(&run.decode),
+            q(&run.preprocess),
+            q(&run.queue),
+            q(&run.transport)
+        );
         for (i, p) in run.per_stream.iter().enumerate() {
             s += &format!("  stream {i}: {}\n", q(p));
         }
-        s += &format!("  RSS start {} end {}\n", mb(run.rss_start_bytes), mb(run.rss_end_bytes));
+        s += &format!("  RSS start {} end {}", mb(run.rss_start_bytes), mb(run.rss_end_bytes));
+        for (sent, bytes) in &run.rss_at_sent {
+            s += &format!(", at {sent} frames sent {}", mb(Some(*bytes)));
+        }
+        s += "\n";
     }
     s
 }

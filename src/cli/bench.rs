@@ -7,7 +7,7 @@ use std::time::Duration;
 use crate::bench::input::{parse_size, Encoding};
 use crate::bench::model::{BenchDtype, ModelBenchOptions};
 use crate::bench::peak::PeakOptions;
-use crate::bench::server::ServerBenchOptions;
+use crate::bench::server::{ServerBenchOptions, SessionStore};
 use crate::model::config::Variant;
 
 #[derive(Debug, clap::Args)]
@@ -113,6 +113,14 @@ pub struct ServerArgs {
     pub threads: Option<usize>,
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Session log folder of the in-process server (as `serve --data-dir`); default: a fresh
+    /// temporary folder, removed afterwards.
+    #[arg(long)]
+    pub data_dir: Option<std::path::PathBuf>,
+    /// Keep the in-process server's session log in memory instead (it then grows with every
+    /// frame stored, by design).
+    #[arg(long, conflicts_with = "data_dir")]
+    pub sessions_in_memory: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -181,6 +189,11 @@ fn server(a: ServerArgs) -> anyhow::Result<()> {
         distinct_frames: a.distinct_frames,
         threads,
         seed: a.seed,
+        sessions: match (a.data_dir, a.sessions_in_memory) {
+            (Some(dir), _) => SessionStore::Folder(dir),
+            (None, true) => SessionStore::Memory,
+            (None, false) => SessionStore::TempFolder,
+        },
     };
     let report = crate::bench::server::run(&opts)?;
     if a.json {

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use super::batcher::JobQueue;
 use super::model::{FrameInput, FrameModel};
 use super::stats::EngineStats;
-use super::Outcome;
+use super::{Outcome, Payload};
 use crate::model::error::ModelError;
 use crate::protocol::Report;
 
@@ -21,19 +21,28 @@ pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<E
         let mut replies = Vec::with_capacity(n);
         let mut inputs = Vec::with_capacity(n);
         for job in batch {
-            let queue_ms = started.duration_since(job.enqueued).as_secs_f64() * 1e3;
-            replies.push((job.reply, queue_ms));
-            inputs.push(job.input);
+            let Payload::Ready(input) = job.payload else {
+                let _ = job.reply.send(Outcome::Done {
+                    result: Err(ModelError::Other("engine bug: an unprepared job reached the model".into())),
+                    timings: job.timing.finish(started, job.enqueued),
+                    batch_size: n,
+                    frame: None,
+                });
+                continue;
+            };
+            replies.push((job.reply, job.timing.finish(started, job.enqueued)));
+            inputs.push(input);
         }
-        stats.batch_sizes.observe(n as f64);
+        stats.batch_sizes.observe(inputs.len() as f64);
         let results = infer_isolating_panics(model.as_ref(), &inputs, &stats);
-        for ((reply, queue_ms), result) in replies.into_iter().zip(results) {
+        for (((reply, timings), result), input) in replies.into_iter().zip(results).zip(inputs) {
             match &result {
                 Ok(_) => stats.frames_ok.fetch_add(1, Ordering::Relaxed),
                 Err(_) => stats.frames_failed.fetch_add(1, Ordering::Relaxed),
             };
             // The receiver may be gone (client disconnected); nothing to do then.
-            let _ = reply.send(Outcome::Done { result: result.map(Box::new), queue_ms, batch_size: n });
+            let frame = Some(Box::new(input));
+            let _ = reply.send(Outcome::Done { result: result.map(Box::new), timings, batch_size: n, frame });
         }
     }
 }
@@ -58,11 +67,15 @@ fn infer_isolating_panics(model: &dyn FrameModel, inputs: &[FrameInput], stats: 
 }
 
 fn panicked(payload: Box<dyn std::any::Any + Send>) -> ModelError {
-    let msg = payload
+    let msg = panic_message(&payload);
+    tracing::error!(panic = %msg, "model panicked on a frame");
+    ModelError::Other(format!("model panicked: {msg}"))
+}
+
+pub(crate) fn panic_message(payload: &Box<dyn std::any::Any + Send>) -> String {
+    payload
         .downcast_ref::<&str>()
         .map(|s| s.to_string())
         .or_else(|| payload.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "non-string panic payload".into());
-    tracing::error!(panic = %msg, "model panicked on a frame");
-    ModelError::Other(format!("model panicked: {msg}"))
+        .unwrap_or_else(|| "non-string panic payload".into())
 }

@@ -95,17 +95,36 @@ impl MtlModel {
 
     /// The forward pass on validated boxes (eval mode).
     pub fn forward(&self, image: &RgbImage, boxes: &[ValidBox]) -> Result<FrameOutput, ModelError> {
+        self.forward_prepared(image, boxes, None)
+    }
+
+    /// The extractor's input for a frame (`Extractor::preprocess`), for `forward_prepared`.
+    pub fn preprocess(&self, image: &RgbImage, boxes: &[ValidBox]) -> Result<Tensor, ModelError> {
+        let bxs: Vec<[i64; 4]> = boxes.iter().map(|b| b.bbox).collect();
+        Ok(self.extractor.preprocess(image, &bxs, &self.device)?)
+    }
+
+    /// `forward` with the extractor input built beforehand (`preprocess` of the same frame and
+    /// boxes), e.g. by the engine's preparer thread; None builds it here (timed as `preprocess`).
+    pub fn forward_prepared(&self, image: &RgbImage, boxes: &[ValidBox], prepared: Option<&Tensor>) -> Result<FrameOutput, ModelError> {
         let mut timings = BTreeMap::new();
         let bxs: Vec<[i64; 4]> = boxes.iter().map(|b| b.bbox).collect();
         let classes: Vec<usize> = boxes.iter().map(|b| b.class).collect();
         let wh = image.dimensions();
 
-        let t = Instant::now();
-        let input = self.extractor.preprocess(image, &bxs, &self.device)?;
-        timings.insert("preprocess".into(), ms(t));
+        let built;
+        let input = match prepared {
+            Some(t) => t,
+            None => {
+                let t = Instant::now();
+                built = self.extractor.preprocess(image, &bxs, &self.device)?;
+                timings.insert("preprocess".into(), ms(t));
+                &built
+            }
+        };
 
         let t = Instant::now();
-        let feats = self.extractor.features(&input, &bxs, wh, false)?;
+        let feats = self.extractor.features(input, &bxs, wh, false)?;
         timings.insert("extractor".into(), ms(t));
 
         // Caption: the first `regions` boxes, zero-padded (SPEC §9.37).
@@ -147,9 +166,14 @@ impl MtlModel {
 
     /// Validate, run and assemble the `Report` of one frame.
     pub fn infer(&self, image: &RgbImage, boxes: &[BoxInput]) -> Result<Report, ModelError> {
+        self.infer_prepared(image, boxes, None)
+    }
+
+    /// `infer` with the extractor input built beforehand (see `forward_prepared`).
+    pub fn infer_prepared(&self, image: &RgbImage, boxes: &[BoxInput], prepared: Option<&Tensor>) -> Result<Report, ModelError> {
         let t0 = Instant::now();
         let valid = self.validate(image, boxes)?;
-        let out = self.forward(image, &valid)?;
+        let out = self.forward_prepared(image, &valid, prepared)?;
         // A frame with no instrument has no edges; candle's softmax refuses an empty tensor.
         let probs = if out.edges.is_empty() { vec![] } else { candle_nn::ops::softmax(&out.edge_logits, 1)?.to_vec2::<f32>()? };
         let edges = out
@@ -214,8 +238,16 @@ impl FrameModel for MtlModel {
         MtlModel::info(self)
     }
 
+    /// Validation and the extractor input (resize/crops, tensor), done on the engine's
+    /// preparer thread while the model runs the previous frame.
+    fn prepare(&self, frame: &mut FrameInput) -> Result<(), ModelError> {
+        let valid = self.validate(&frame.image, &frame.boxes)?;
+        frame.prepared = Some(self.preprocess(&frame.image, &valid)?);
+        Ok(())
+    }
+
     fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {
-        frames.iter().map(|f| self.infer(&f.image, &f.boxes)).collect()
+        frames.iter().map(|f| self.infer_prepared(&f.image, &f.boxes, f.prepared.as_ref())).collect()
     }
 }
 

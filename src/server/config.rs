@@ -97,6 +97,7 @@ impl ServerConfig {
             max_batch: self.max_batch,
             max_batch_wait: Duration::from_millis(self.max_batch_wait_ms),
             workers: self.workers,
+            preparers: 1,
         }
     }
 }

@@ -16,7 +16,7 @@ use serde::Deserialize;
 use super::error::ApiError;
 use super::messages::ServerMessage;
 use super::pipeline::{self, Answer, Origin, Stamp};
-use super::watch::WatchEvent;
+use super::publish::Publisher;
 use super::AppState;
 use crate::protocol::{BoxInput, Report};
 
@@ -57,16 +57,15 @@ pub async fn post_frame(State(st): State<AppState>, req: Request) -> Result<Json
         ));
     };
     let origin = Origin::new(frame.session.clone(), frame.seq, received, frame.time_ms);
-    let preview = frame.session.as_deref().filter(|s| st.sessions.wants_frames(s)).map(|_| st.cfg.limits.watch_frame_side);
-    let prepared = match pipeline::prepare(&st, frame.image, frame.boxes, preview).await {
-        Ok(p) => p,
+    let source = match pipeline::admit(&st, frame.image, frame.boxes) {
+        Ok(s) => s,
         Err(e) => {
             st.metrics.count_dropped("invalid");
             origin.persist_error(&st, &e).await;
             return Err(e);
         }
     };
-    let rx = match pipeline::submit(&st, prepared.input, None) {
+    let rx = match pipeline::submit(&st, source, None) {
         Ok(rx) => rx,
         Err(a) => {
             let Answer::Dropped(reason) = a else { unreachable!("submit only drops") };
@@ -75,14 +74,13 @@ pub async fn post_frame(State(st): State<AppState>, req: Request) -> Result<Json
             return Err(if reason == "overloaded" { ApiError::overloaded() } else { ApiError::shutting_down() });
         }
     };
-    let stamp = Stamp { received, decode_ms: prepared.decode_ms, session: frame.session.clone(), seq: frame.seq };
-    let mut answer = pipeline::await_outcome(&st, rx, stamp).await;
+    let stamp = Stamp { received, session: frame.session.clone(), seq: frame.seq };
+    let (mut answer, decoded) = pipeline::await_outcome(&st, rx, stamp).await;
     origin.persist_answer(&st, &mut answer).await;
     match answer {
         Answer::Report(report) => {
             if let Some(s) = &frame.session {
-                let text = ServerMessage::Report(&report).to_text();
-                st.sessions.publish(s, WatchEvent { report_json: text, preview: prepared.preview });
+                Publisher::start(&st).publish(s, ServerMessage::Report(&report).to_text(), decoded);
             }
             Ok(Json(*report))
         }

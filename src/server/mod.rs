@@ -11,6 +11,7 @@ pub mod limits;
 pub mod messages;
 pub mod metrics;
 pub mod pipeline;
+pub mod publish;
 pub mod sessions;
 pub mod socket;
 pub mod stream;

@@ -1,6 +1,8 @@
-//! The path of one frame, shared by `POST /v1/frames` and `/v1/stream`: check and decode off
-//! the async threads, validate the boxes, queue it, and stamp the model's Report with the
-//! server's timings, the model reference and the caller's session/seq.
+//! The path of one frame, shared by `POST /v1/frames` and `/v1/stream`: check the image header
+//! and the boxes at once (cheap), queue the still-encoded frame, and stamp the model's Report
+//! with the server's timings, the model reference and the caller's session/seq. The engine
+//! decodes a frame only when it is still its stream's newest (`engine::batcher`), on its
+//! preparer thread, overlapped with the model's work on the previous frame.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -10,19 +12,12 @@ use axum::body::Bytes;
 use super::error::ApiError;
 use super::limits;
 use super::AppState;
-use crate::engine::model::FrameInput;
-use crate::engine::{DropReason, Outcome, StreamKey, SubmitError};
+use crate::engine::model::{FrameInput, FrameSource};
+use crate::engine::{DropReason, FrameTimings, Outcome, StreamKey, SubmitError};
+use crate::model::error::{InputError, ModelError};
 use crate::model::validate::validate_boxes;
 use crate::protocol::{BoxInput, ModelRef, Report};
 use crate::session::FrameRecord;
-
-/// A frame ready for the engine.
-pub struct Prepared {
-    pub input: FrameInput,
-    pub decode_ms: f64,
-    /// Downscaled JPEG for `watch?frames=1` subscribers, made only when one is listening.
-    pub preview: Option<Bytes>,
-}
 
 /// What became of a frame.
 pub enum Answer {
@@ -32,23 +27,40 @@ pub enum Answer {
     Error(ApiError),
 }
 
-/// Check the image header, decode, validate the boxes (and make a preview when asked), on the
-/// blocking pool so a large decode never stalls other connections.
-pub async fn prepare(st: &AppState, image: Bytes, boxes: Vec<BoxInput>, preview_side: Option<u32>) -> Result<Prepared, ApiError> {
-    let limits = st.cfg.limits.clone();
-    let classes = st.engine.info().node_classes.clone();
-    let work = move || -> Result<Prepared, ApiError> {
-        let t0 = Instant::now();
-        let checked = limits::check_image(&image, &limits)?;
-        // Boxes first: cheaper than decoding, and a bad box makes the decode wasted work.
-        validate_boxes(&boxes, checked.width, checked.height, &classes, limits.max_boxes)?;
-        let rgb = limits::decode(&checked, &limits)?;
-        let preview = preview_side.map(|side| encode_preview(&rgb, side)).transpose()?;
-        Ok(Prepared { input: FrameInput { image: rgb, boxes }, decode_ms: t0.elapsed().as_secs_f64() * 1e3, preview })
-    };
-    tokio::task::spawn_blocking(work)
-        .await
-        .map_err(|e| ApiError::new(axum::http::StatusCode::INTERNAL_SERVER_ERROR, "internal", format!("decoder task failed: {e}")))?
+/// Check the image header (format, size limits, JPEG end marker) and validate the boxes
+/// against it — no pixel is decoded here, so it runs inline — and wrap the bytes for the
+/// engine, which decodes them lazily.
+pub fn admit(st: &AppState, image: Bytes, boxes: Vec<BoxInput>) -> Result<FrameSource, ApiError> {
+    let limits = &st.cfg.limits;
+    let checked = limits::check_image(&image, limits)?;
+    validate_boxes(&boxes, checked.width, checked.height, &st.engine.info().node_classes, limits.max_boxes)?;
+    let limits = limits.clone();
+    Ok(FrameSource::Encoded(Box::new(move || {
+        let checked = limits::check_image(&image, &limits).map_err(image_error)?;
+        let rgb = limits::decode(&checked, &limits).map_err(image_error)?;
+        Ok(FrameInput::new(rgb, boxes))
+    })))
+}
+
+/// A decode failure as the engine carries it: `ApiError::from` turns it back into a 422
+/// `invalid_image` naming the field `image`.
+fn image_error(e: ApiError) -> ModelError {
+    ModelError::Input(InputError::Image(e.message))
+}
+
+/// Make the watch preview of a decoded frame on the blocking pool; None (logged) if that fails.
+pub async fn preview(frame: Box<FrameInput>, side: u32) -> Option<Bytes> {
+    match tokio::task::spawn_blocking(move || encode_preview(&frame.image, side)).await {
+        Ok(Ok(jpeg)) => Some(jpeg),
+        Ok(Err(e)) => {
+            tracing::warn!("watch preview: {}", e.message);
+            None
+        }
+        Err(e) => {
+            tracing::warn!("watch preview task failed: {e}");
+            None
+        }
+    }
 }
 
 fn encode_preview(rgb: &image::RgbImage, side: u32) -> Result<Bytes, ApiError> {
@@ -82,9 +94,9 @@ pub fn with_frame_size_comment(jpeg: Vec<u8>, w: u32, h: u32) -> Vec<u8> {
     out
 }
 
-/// Queue a prepared frame; Err is the immediate answer (overloaded / shutting down).
-pub fn submit(st: &AppState, input: FrameInput, stream: Option<StreamKey>) -> Result<tokio::sync::oneshot::Receiver<Outcome>, Answer> {
-    st.engine.submit(input, stream).map_err(|e| match e {
+/// Queue an admitted frame; Err is the immediate answer (overloaded / shutting down).
+pub fn submit(st: &AppState, source: FrameSource, stream: Option<StreamKey>) -> Result<tokio::sync::oneshot::Receiver<Outcome>, Answer> {
+    st.engine.submit(source, stream).map_err(|e| match e {
         SubmitError::Overloaded => Answer::Dropped("overloaded"),
         SubmitError::ShuttingDown => Answer::Dropped("shutting_down"),
     })
@@ -93,30 +105,38 @@ pub fn submit(st: &AppState, input: FrameInput, stream: Option<StreamKey>) -> Re
 /// Identifies the frame in the answer.
 pub struct Stamp {
     pub received: Instant,
-    pub decode_ms: f64,
     pub session: Option<String>,
     pub seq: Option<i64>,
 }
 
-/// Wait for the engine's outcome and turn it into an Answer; counts metrics.
-pub async fn await_outcome(st: &AppState, rx: tokio::sync::oneshot::Receiver<Outcome>, stamp: Stamp) -> Answer {
-    let answer = match rx.await {
-        Ok(Outcome::Done { result: Ok(report), queue_ms, .. }) => Answer::Report(Box::new(finish(st, *report, queue_ms, stamp))),
-        Ok(Outcome::Done { result: Err(e), .. }) => Answer::Error(e.into()),
-        Ok(Outcome::Dropped(DropReason::Superseded)) => Answer::Dropped("superseded"),
+/// Wait for the engine's outcome and turn it into an Answer; counts metrics. The decoded
+/// frame comes back with a report (for a watch preview).
+pub async fn await_outcome(st: &AppState, rx: tokio::sync::oneshot::Receiver<Outcome>, stamp: Stamp) -> (Answer, Option<Box<FrameInput>>) {
+    let (answer, frame) = match rx.await {
+        Ok(Outcome::Done { result: Ok(report), timings, frame, .. }) => (Answer::Report(Box::new(finish(st, *report, timings, stamp))), frame),
+        Ok(Outcome::Done { result: Err(e), .. }) => {
+            // Bad input found by the engine (an undecodable image) is an invalid frame, as when
+            // the server finds it; a failure inside the model is not.
+            if matches!(e, ModelError::Input(_)) {
+                st.metrics.count_dropped("invalid");
+            }
+            (Answer::Error(e.into()), None)
+        }
+        Ok(Outcome::Dropped(DropReason::Superseded)) => (Answer::Dropped("superseded"), None),
         // The engine went away with the frame queued: only happens while shutting down.
-        Err(_) => Answer::Dropped("shutting_down"),
+        Err(_) => (Answer::Dropped("shutting_down"), None),
     };
     if let Answer::Dropped(reason) = &answer {
         st.metrics.count_dropped(reason);
     }
-    answer
+    (answer, frame)
 }
 
-fn finish(st: &AppState, mut report: Report, queue_ms: f64, stamp: Stamp) -> Report {
+fn finish(st: &AppState, mut report: Report, engine: FrameTimings, stamp: Stamp) -> Report {
     let timings: &mut BTreeMap<String, f64> = &mut report.timings_ms;
-    timings.insert("decode".into(), stamp.decode_ms);
-    timings.insert("queue".into(), queue_ms);
+    timings.insert("decode".into(), engine.decode_ms);
+    timings.insert("preprocess".into(), engine.preprocess_ms);
+    timings.insert("queue".into(), engine.queue_ms);
     timings.insert("total".into(), stamp.received.elapsed().as_secs_f64() * 1e3);
     if report.model.is_none() {
         let info = st.engine.info();

@@ -8,6 +8,7 @@
 //! is replaced by the next one of the same stream and answered `dropped: superseded`.
 //! With a session name, each answer is stored in the session log before it is sent.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::body::Bytes;
@@ -28,7 +29,7 @@ use super::pipeline::{self, Answer, Origin, Stamp};
 use super::socket::{
     close_message, is_too_big, ConnPermit, Outbox, SocketGuard, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG,
 };
-use super::watch::WatchEvent;
+use super::publish::Publisher;
 use super::AppState;
 use crate::engine::StreamKey;
 use crate::protocol::BoxInput;
@@ -85,6 +86,9 @@ struct Connection {
     header: Option<(i64, Vec<BoxInput>, Option<f64>)>,
     next_seq: i64,
     answers: FuturesOrdered<Pending>,
+    /// Publishes this connection's reports to its session's watchers, in order (made on the
+    /// first report of a named session).
+    publisher: Option<Arc<Publisher>>,
 }
 
 /// What the read loop does after a message.
@@ -95,7 +99,7 @@ enum Flow {
 
 impl Connection {
     fn new(st: AppState, authed: bool, session: Option<String>, key: StreamKey) -> Self {
-        Self { st, key, authed, hello_done: false, session, live: None, header: None, next_seq: 0, answers: FuturesOrdered::new() }
+        Self { st, key, authed, hello_done: false, session, live: None, header: None, next_seq: 0, answers: FuturesOrdered::new(), publisher: None }
     }
 
     async fn run(mut self, socket: WebSocket) {
@@ -289,16 +293,15 @@ impl Connection {
         let received = Instant::now();
         let origin = self.origin(seq, received, time_ms);
         let st = self.st.clone();
-        let preview = self.session.as_deref().filter(|s| st.sessions.wants_frames(s)).map(|_| st.cfg.limits.watch_frame_side);
-        let prepared = match pipeline::prepare(&st, image, boxes, preview).await {
-            Ok(p) => p,
+        let source = match pipeline::admit(&st, image, boxes) {
+            Ok(s) => s,
             Err(e) => {
                 st.metrics.count_dropped("invalid");
                 self.reply_error(origin, e);
                 return;
             }
         };
-        let rx = match pipeline::submit(&st, prepared.input, Some(self.key)) {
+        let rx = match pipeline::submit(&st, source, Some(self.key)) {
             Ok(rx) => rx,
             Err(mut answer) => {
                 if let Answer::Dropped(reason) = &answer {
@@ -307,7 +310,7 @@ impl Connection {
                 self.answers.push_back(
                     async move {
                         origin.persist_answer(&st, &mut answer).await;
-                        render(&st, answer, seq, None, None)
+                        render(answer, seq)
                     }
                     .boxed(),
                 );
@@ -315,30 +318,32 @@ impl Connection {
             }
         };
         let session = self.session.clone();
-        let stamp = Stamp { received, decode_ms: prepared.decode_ms, session: session.clone(), seq: Some(seq) };
-        let preview = prepared.preview;
+        let stamp = Stamp { received, session: session.clone(), seq: Some(seq) };
+        let publisher = session.as_ref().map(|_| self.publisher.get_or_insert_with(|| Arc::new(Publisher::start(&st))).clone());
         self.answers.push_back(
             async move {
-                let mut answer = pipeline::await_outcome(&st, rx, stamp).await;
+                let (mut answer, frame) = pipeline::await_outcome(&st, rx, stamp).await;
                 origin.persist_answer(&st, &mut answer).await;
-                render(&st, answer, seq, session.as_deref(), preview)
+                let text = render_ref(&answer, seq);
+                if let (Answer::Report(_), Some(s), Some(p)) = (&answer, &session, publisher) {
+                    p.publish(s, text.clone(), frame);
+                }
+                text
             }
             .boxed(),
         );
     }
 }
 
-/// The text message for an answer; a report is also published to the session's watchers.
-fn render(st: &AppState, answer: Answer, seq: i64, session: Option<&str>, preview: Option<Bytes>) -> String {
+/// The text message for an answer.
+fn render(answer: Answer, seq: i64) -> String {
+    render_ref(&answer, seq)
+}
+
+fn render_ref(answer: &Answer, seq: i64) -> String {
     match answer {
-        Answer::Report(report) => {
-            let text = ServerMessage::Report(&report).to_text();
-            if let Some(s) = session {
-                st.sessions.publish(s, WatchEvent { report_json: text.clone(), preview });
-            }
-            text
-        }
+        Answer::Report(report) => ServerMessage::Report(report).to_text(),
         Answer::Dropped(reason) => ServerMessage::Dropped { seq, reason }.to_text(),
-        Answer::Error(e) => error_text(Some(seq), &e),
+        Answer::Error(e) => error_text(Some(seq), e),
     }
 }
