@@ -357,3 +357,32 @@ async fn the_connection_limit_refuses_with_503_and_frees_on_close() {
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
 }
+
+/// A frame whose header is fine but whose pixels do not decode now fails in the engine's lazy
+/// decode stage, not in the server before queueing: still an `invalid_image` error naming
+/// `image`, for its seq, counted as invalid; the stream goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frame_that_fails_to_decode_in_the_engine_is_answered_invalid_image() {
+    let srv = start_server(model(), test_config()).await;
+    let (mut ws, _) = stream_connect(&srv, json!({"type": "hello", "session": "undecodable"})).await;
+    let mut bad = png(64, 48);
+    // Inside the IDAT chunk (signature 8 + IHDR 25 + length and type 8): the header still reads.
+    for b in &mut bad[41..49] {
+        *b ^= 0xFF;
+    }
+    send_frame(&mut ws, 0, &boxes(), &bad).await;
+    let e = next_json(&mut ws).await;
+    assert_eq!(
+        (e["type"].as_str(), e["seq"].as_i64(), e["code"].as_str(), e["field"].as_str()),
+        (Some("error"), Some(0), Some("invalid_image"), Some("image")),
+        "{e}"
+    );
+    send_frame(&mut ws, 1, &boxes(), &png(64, 48)).await;
+    let r = next_json(&mut ws).await;
+    assert_eq!((r["type"].as_str(), r["seq"].as_i64()), (Some("report"), Some(1)), "{r}");
+    let t = &r["timings_ms"];
+    assert!(t["decode"].as_f64().unwrap() > 0.0 && t["preprocess"].as_f64().unwrap() >= 0.0, "{t}");
+    assert!(t["total"].as_f64().unwrap() >= t["decode"].as_f64().unwrap() + t["queue"].as_f64().unwrap(), "{t}");
+    let metrics = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("surgscene_frames_dropped_total{reason=\"invalid\"} 1"), "{metrics}");
+}

@@ -360,27 +360,29 @@ async fn run_streams(url: &str, n: usize, frames: Arc<Vec<BenchFrame>>, o: &Serv
         })
         .collect();
     // RSS once a second while the streams run, with the number of reports so far.
+    let (stop_sampler, mut stopped) = tokio::sync::oneshot::channel::<()>();
     let sampler = {
         let answered_total = answered_total.clone();
         tokio::spawn(async move {
             let mut timeline = Vec::new();
             let mut tick = tokio::time::interval(Duration::from_secs(1));
-            loop {
-                tick.tick().await;
+            while timeline.len() < 4 * 3600 {
+                tokio::select! {
+                    _ = &mut stopped => break,
+                    _ = tick.tick() => {}
+                }
                 if let Some(r) = super::rss::read() {
                     timeline.push((start.elapsed().as_secs_f64(), answered_total.load(Ordering::Relaxed), r.current_bytes));
                 }
-                if timeline.len() >= 4 * 3600 {
-                    break timeline;
-                }
             }
+            timeline
         })
     };
     let mut results = Vec::with_capacity(n);
     for t in tasks {
         results.push(t.await.context("stream task")??);
     }
-    sampler.abort();
+    let _ = stop_sampler.send(());
     let timeline = if in_process { sampler.await.unwrap_or_default() } else { Vec::new() };
     let mut run = summarise(n, o, &results, start, rss_start, rss(), timeline);
     run.rss_at_sent = std::mem::take(&mut *milestones.taken.lock().expect("milestones"));
