@@ -1,6 +1,7 @@
 //! The HTTP/WebSocket server (issue #5): routes, shared state, start-up and graceful shutdown.
 //! The model runs on the engine's threads; handlers only decode, queue and await.
 
+pub mod alloc;
 pub mod auth;
 pub mod config;
 pub mod dashboard;
@@ -184,6 +185,7 @@ pub struct Server {
 impl Server {
     /// Check the auth settings, start the engine on `model`, bind `cfg.addr`.
     pub async fn bind(model: Arc<dyn FrameModel>, cfg: ServerConfig) -> anyhow::Result<Server> {
+        alloc::keep_large_buffers_off_the_heap();
         let auth = auth::resolve(&cfg)?.map(Arc::new);
         let data_dir = cfg.data_dir.clone();
         let session_log = tokio::task::spawn_blocking(move || crate::session::SessionLog::open(data_dir.as_deref()))
