@@ -78,6 +78,7 @@ impl MtlModel {
         let mut model = Self::from_varbuilder(config, vb, device, hash)
             .map_err(|e| anyhow::anyhow!("{}: {e}", weights.display()))?;
         model.extractor.fold_batchnorm()?;
+        model.caption.set_backend(crate::model::caption::fast::CaptionBackend::from_env()?)?;
         Ok(model)
     }
 

@@ -19,11 +19,11 @@ pub fn mask_to_bias(mask: &Tensor) -> Result<Tensor> {
 /// slots and no dropout on the attention weights).
 #[derive(Debug, Clone)]
 pub struct ScaledDotProductAttention {
-    fc_q: Linear,
-    fc_k: Linear,
-    fc_v: Linear,
-    fc_o: Linear,
-    heads: usize,
+    pub(crate) fc_q: Linear,
+    pub(crate) fc_k: Linear,
+    pub(crate) fc_v: Linear,
+    pub(crate) fc_o: Linear,
+    pub(crate) heads: usize,
     d_k: usize,
 }
 
@@ -70,7 +70,7 @@ impl ScaledDotProductAttention {
 #[derive(Debug, Clone)]
 pub struct MultiHeadAttention {
     pub attention: ScaledDotProductAttention,
-    layer_norm: LayerNorm,
+    pub(crate) layer_norm: LayerNorm,
 }
 
 impl MultiHeadAttention {

@@ -7,7 +7,7 @@ use std::cmp::Ordering;
 
 use candle_core::{bail, Result, Tensor, D};
 
-use super::decoder::MeshedDecoder;
+use super::decoder::{DecoderState, MeshedDecoder};
 
 /// Score of every continuation of a finished beam other than token 0 (the reference's −999).
 const FINISHED_OTHER: f32 = -999.0;
@@ -24,11 +24,51 @@ fn rank(a: (usize, f32), b: (usize, f32)) -> Ordering {
     by_score.then(a.0.cmp(&b.0))
 }
 
-/// Indices of the `k` best candidates, best first.
+/// Indices of the `k` best candidates, best first. `rank` is a strict total order (indices
+/// differ), so selecting the k best and sorting only them gives the full sort's prefix.
 pub fn top_k(candidates: &[f32], k: usize) -> Vec<usize> {
     let mut idx: Vec<(usize, f32)> = candidates.iter().copied().enumerate().collect();
+    if k == 0 {
+        return Vec::new();
+    }
+    if k < idx.len() {
+        idx.select_nth_unstable_by(k - 1, |&a, &b| rank(a, b));
+        idx.truncate(k);
+    }
     idx.sort_by(|&a, &b| rank(a, b));
-    idx.into_iter().take(k).map(|(i, _)| i).collect()
+    idx.into_iter().map(|(i, _)| i).collect()
+}
+
+/// One decoding step for every row, and beam re-selection: what the beam search needs from a
+/// decoder, so the candle decoder and the fast inference decoder share one search.
+pub trait StepDecoder {
+    /// Decoding rows now (sample-major).
+    fn rows(&self) -> usize;
+    /// Feeds one token per row; the next token's log-probabilities `[rows, V]`, row-major.
+    fn step_log_probs(&mut self, tokens: &[u32]) -> Result<Vec<f32>>;
+    /// New row i continues old row `parents[i]`.
+    fn select_rows(&mut self, parents: &[u32]) -> Result<()>;
+}
+
+/// The candle decoder with its cached state.
+struct CandleStepper<'a> {
+    decoder: &'a MeshedDecoder,
+    state: DecoderState,
+}
+
+impl StepDecoder for CandleStepper<'_> {
+    fn rows(&self) -> usize {
+        self.state.rows()
+    }
+
+    fn step_log_probs(&mut self, tokens: &[u32]) -> Result<Vec<f32>> {
+        let logits = self.decoder.step(&mut self.state, tokens)?;
+        candle_nn::ops::log_softmax(&logits, D::Minus1)?.flatten_all()?.to_vec1()
+    }
+
+    fn select_rows(&mut self, parents: &[u32]) -> Result<()> {
+        self.state.select_rows(parents)
+    }
 }
 
 /// Per sample of `enc`: the best beam's `max_steps` tokens and its total log-probability.
@@ -41,15 +81,26 @@ pub fn beam_search(
     bos: u32,
     eos: u32,
 ) -> Result<Vec<(Vec<u32>, f32)>> {
-    let v = decoder.vocab_size();
-    if beam_size == 0 || beam_size > v {
-        bail!("beam search: beam size {beam_size} must be in 1..={v} (the vocabulary size)");
+    check_args(decoder.vocab_size(), beam_size, max_steps)?;
+    let mut stepper = CandleStepper { decoder, state: decoder.start(enc, enc_mask)? };
+    search(&mut stepper, decoder.vocab_size(), beam_size, max_steps, bos, eos)
+}
+
+/// The argument checks of every beam search.
+pub fn check_args(vocab: usize, beam_size: usize, max_steps: usize) -> Result<()> {
+    if beam_size == 0 || beam_size > vocab {
+        bail!("beam search: beam size {beam_size} must be in 1..={vocab} (the vocabulary size)");
     }
     if max_steps == 0 {
         bail!("beam search: max_steps must be at least 1");
     }
-    let mut state = decoder.start(enc, enc_mask)?;
-    let samples = state.rows();
+    Ok(())
+}
+
+/// The search itself over any [`StepDecoder`] whose rows start as one per sample.
+pub fn search(dec: &mut impl StepDecoder, v: usize, beam_size: usize, max_steps: usize, bos: u32, eos: u32) -> Result<Vec<(Vec<u32>, f32)>> {
+    check_args(v, beam_size, max_steps)?;
+    let samples = dec.rows();
     // Per decoding row (sample-major, `cur` beams per sample).
     let mut cur = 1;
     let mut words = vec![bos; samples];
@@ -57,8 +108,10 @@ pub fn beam_search(
     let mut alive = vec![true; samples];
     let mut history: Vec<Vec<u32>> = vec![Vec::with_capacity(max_steps); samples];
     for t in 0..max_steps {
-        let logits = decoder.step(&mut state, &words)?;
-        let logp: Vec<f32> = candle_nn::ops::log_softmax(&logits, D::Minus1)?.flatten_all()?.to_vec1()?;
+        let logp = dec.step_log_probs(&words)?;
+        if logp.len() != samples * cur * v {
+            bail!("beam search: the decoder returned {} log-probabilities for {} rows of {v}", logp.len(), samples * cur);
+        }
         if t > 0 {
             for (a, &w) in alive.iter_mut().zip(&words) {
                 *a &= w != eos;
@@ -90,7 +143,7 @@ pub fn beam_search(
                 next_history.push(h);
             }
         }
-        state.select_rows(&parents)?;
+        dec.select_rows(&parents)?;
         words = next_words;
         scores = next_scores;
         alive = next_alive;

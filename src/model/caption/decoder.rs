@@ -16,12 +16,12 @@ use crate::model::config::CaptionConfig;
 pub const PAD: u32 = 1;
 
 #[derive(Debug, Clone)]
-struct DecoderLayer {
-    self_att: MultiHeadAttention,
-    enc_att: MultiHeadAttention,
-    pwff: PositionWiseFeedForward,
+pub(crate) struct DecoderLayer {
+    pub(crate) self_att: MultiHeadAttention,
+    pub(crate) enc_att: MultiHeadAttention,
+    pub(crate) pwff: PositionWiseFeedForward,
     /// One gate per encoder level (`fc_alpha1`, `fc_alpha2`, …), `[d_model, 2·d_model]`.
-    fc_alpha: Vec<Linear>,
+    pub(crate) fc_alpha: Vec<Linear>,
 }
 
 impl DecoderLayer {
@@ -116,14 +116,14 @@ impl DecoderState {
 
 #[derive(Debug, Clone)]
 pub struct MeshedDecoder {
-    word_emb: Tensor,
+    pub(crate) word_emb: Tensor,
     /// Frozen `[max_len + 1, d_model]` table, loaded as stored (xavier-overwritten, SPEC §9.25).
-    pos_emb: Tensor,
-    layers: Vec<DecoderLayer>,
-    fc: Linear,
-    max_len: usize,
-    d_model: usize,
-    levels: usize,
+    pub(crate) pos_emb: Tensor,
+    pub(crate) layers: Vec<DecoderLayer>,
+    pub(crate) fc: Linear,
+    pub(crate) max_len: usize,
+    pub(crate) d_model: usize,
+    pub(crate) levels: usize,
 }
 
 impl MeshedDecoder {

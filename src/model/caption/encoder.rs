@@ -17,9 +17,9 @@ pub const KERNEL_SIZE: usize = 3;
 
 /// `H ← LN_2(A + FF(A))`, `A = LN_1(H + MHA(H, H, H))` (M2's `EncoderLayer`).
 #[derive(Debug, Clone)]
-struct EncoderLayer {
-    mhatt: MultiHeadAttention,
-    pwff: PositionWiseFeedForward,
+pub(crate) struct EncoderLayer {
+    pub(crate) mhatt: MultiHeadAttention,
+    pub(crate) pwff: PositionWiseFeedForward,
 }
 
 impl EncoderLayer {
@@ -38,16 +38,16 @@ impl EncoderLayer {
 
 #[derive(Debug, Clone)]
 pub struct CaptionEncoder {
-    fc: Linear,
+    pub(crate) fc: Linear,
     /// Applied after the kernel and again after ReLU/dropout (the authors reuse one module).
-    layer_norm: LayerNorm,
+    pub(crate) layer_norm: LayerNorm,
     /// Depthwise `[regions, 1, k]` kernel along the feature axis; `None` = plain variant.
-    kernel: Option<Tensor>,
-    layers: Vec<EncoderLayer>,
-    mask_mode: EncoderMask,
-    regions: usize,
-    d_in: usize,
-    d_model: usize,
+    pub(crate) kernel: Option<Tensor>,
+    pub(crate) layers: Vec<EncoderLayer>,
+    pub(crate) mask_mode: EncoderMask,
+    pub(crate) regions: usize,
+    pub(crate) d_in: usize,
+    pub(crate) d_model: usize,
 }
 
 impl CaptionEncoder {

@@ -47,6 +47,18 @@ enum LinearWeight {
 }
 
 impl Linear {
+    /// `Wᵀ` `[in, out]`, contiguous (a snapshot for the fast inference path).
+    pub(crate) fn weight_t(&self) -> Result<Tensor> {
+        match &self.weight {
+            LinearWeight::Fixed(wt) => Ok(wt.clone()),
+            LinearWeight::Trainable(w) => w.t()?.contiguous(),
+        }
+    }
+
+    pub(crate) fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
         let weight = if weight.track_op() {
             LinearWeight::Trainable(weight)
@@ -127,6 +139,11 @@ impl LayerNorm {
         })
     }
 
+    /// `(weight, bias)`, each `[d]`.
+    pub(crate) fn params(&self) -> (&Tensor, &Tensor) {
+        (&self.weight, &self.bias)
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // The fused kernel has no backward pass; use it only when nothing needs gradients.
         if x.track_op() || self.weight.track_op() || self.bias.track_op() {
@@ -140,9 +157,9 @@ impl LayerNorm {
 /// `LN(x + Dropout(fc2(Dropout(ReLU(fc1 x)))))` (M2's `PositionWiseFeedForward`).
 #[derive(Debug, Clone)]
 pub struct PositionWiseFeedForward {
-    fc1: Linear,
-    fc2: Linear,
-    layer_norm: LayerNorm,
+    pub(crate) fc1: Linear,
+    pub(crate) fc2: Linear,
+    pub(crate) layer_norm: LayerNorm,
 }
 
 impl PositionWiseFeedForward {

@@ -6,6 +6,7 @@ pub mod attention;
 pub mod beam;
 pub mod decoder;
 pub mod encoder;
+pub mod fast;
 pub mod layers;
 
 use candle_core::{Result, Tensor};
@@ -14,6 +15,7 @@ use candle_nn::VarBuilder;
 use crate::model::config::CaptionConfig;
 use decoder::MeshedDecoder;
 use encoder::CaptionEncoder;
+use fast::{CaptionBackend, FastCaption};
 
 pub use decoder::PAD;
 
@@ -21,6 +23,9 @@ pub use decoder::PAD;
 pub struct CaptionModel {
     encoder: CaptionEncoder,
     decoder: MeshedDecoder,
+    /// The inference-only copy eval-mode `encode` and `beam_search` use when present
+    /// ([`CaptionModel::set_backend`]); shared by clones.
+    fast: Option<std::sync::Arc<FastCaption>>,
 }
 
 impl CaptionModel {
@@ -34,14 +39,48 @@ impl CaptionModel {
         Ok(Self {
             encoder: CaptionEncoder::new(cfg, d_in, &vb.pp("encoder"))?,
             decoder: MeshedDecoder::new(cfg, vocab_size, &vb.pp("decoder"))?,
+            fast: None,
         })
+    }
+
+    /// Picks the eval-mode path. `Fast` snapshots the parameters into the fast path; it stays
+    /// on candle for weights that are not on the CPU and for trainable ones (variables, which
+    /// training changes under a snapshot; candle also runs other LayerNorm arithmetic for
+    /// them). `Candle` drops the snapshot.
+    pub fn set_backend(&mut self, backend: CaptionBackend) -> Result<()> {
+        let w = &self.decoder.word_emb;
+        self.fast = match backend {
+            CaptionBackend::Fast if w.device().is_cpu() && !w.is_variable() && !w.track_op() => {
+                Some(std::sync::Arc::new(FastCaption::new(&self.encoder, &self.decoder)?))
+            }
+            _ => None,
+        };
+        Ok(())
+    }
+
+    /// The path eval-mode `encode` and `beam_search` take now.
+    pub fn backend(&self) -> CaptionBackend {
+        if self.fast.is_some() {
+            CaptionBackend::Fast
+        } else {
+            CaptionBackend::Candle
+        }
+    }
+
+    /// The fast path's modules, when [`CaptionBackend::Fast`] is in use.
+    pub fn fast(&self) -> Option<&FastCaption> {
+        self.fast.as_deref()
     }
 
     /// `feats` `[B, regions, d_in]` (zero-padded), `n_boxes` per sample (read only by
     /// `EncoderMask::BoxCount`) → encoder levels `[B, layers, regions, d_model]` and the
     /// key mask `[B, 1, 1, regions]` (u8, 1 = masked).
+    /// Eval mode on inputs that need no gradient runs the fast path when it is in use.
     pub fn encode(&self, feats: &Tensor, n_boxes: &[usize], train: bool) -> Result<(Tensor, Tensor)> {
-        self.encoder.forward(feats, n_boxes, train)
+        match &self.fast {
+            Some(fast) if !train && !feats.track_op() => fast.encoder.forward(feats, n_boxes),
+            _ => self.encoder.forward(feats, n_boxes, train),
+        }
     }
 
     /// Teacher forcing: `tokens` `[B, L]` → logits `[B, L, V]` (not log-softmax).
@@ -60,12 +99,21 @@ impl CaptionModel {
         bos: u32,
         eos: u32,
     ) -> Result<Vec<(Vec<u32>, f32)>> {
-        beam::beam_search(&self.decoder, enc, enc_mask, beam_size, max_steps, bos, eos)
+        match &self.fast {
+            Some(fast) => fast.beam_search(enc, enc_mask, beam_size, max_steps, bos, eos),
+            None => beam::beam_search(&self.decoder, enc, enc_mask, beam_size, max_steps, bos, eos),
+        }
     }
 
     /// Replaces the encoder's CBS kernel `[regions, 1, k]` (training rebuilds it from σ each
-    /// epoch); the plain variant has no kernel and ignores this.
+    /// epoch); the plain variant has no kernel and ignores this. The fast copy takes it too
+    /// (or is dropped, falling back to candle, if it cannot).
     pub fn set_cbs_kernel(&mut self, kernel: Tensor) {
+        if let Some(fast) = &mut self.fast {
+            if self.encoder.kernel().is_some() && std::sync::Arc::make_mut(fast).encoder.set_kernel(&kernel).is_err() {
+                self.fast = None;
+            }
+        }
         self.encoder.set_kernel(kernel)
     }
 

@@ -1,0 +1,87 @@
+//! Inference-only CPU path of the caption head (issue #8): the encoder and the beam search's
+//! decoder step on contiguous f32 buffers, a handful of `gemm` calls per layer (all beams of
+//! all samples batched in each) and fused loops in place of dozens of small candle ops per
+//! layer per step. The candle modules stay the reference and the training path (autograd);
+//! this is a snapshot of their parameters, built when a model is loaded for inference
+//! (`CaptionModel::set_backend`), checked against them in `tests/fast_caption.rs`.
+
+pub mod attention;
+pub mod decoder;
+pub mod encoder;
+pub mod ops;
+
+use candle_core::{Result, Tensor};
+
+use super::beam::{self, StepDecoder};
+use super::{decoder::MeshedDecoder, encoder::CaptionEncoder};
+pub use decoder::{FastDecoder, FastDecoderState};
+pub use encoder::FastEncoder;
+
+/// Which code runs the caption head at inference on the CPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CaptionBackend {
+    /// This module (the default).
+    Fast,
+    /// The candle modules: the reference, and the path on other devices and in training.
+    Candle,
+}
+
+impl CaptionBackend {
+    /// The environment variable that picks the backend at load time.
+    pub const ENV: &'static str = "SURGSCENE_CAPTION";
+
+    /// `SURGSCENE_CAPTION=candle` picks the candle modules; unset or `fast` this module. Any
+    /// other value is an error so a typo does not silently measure the wrong path.
+    pub fn from_env() -> Result<Self> {
+        match std::env::var(Self::ENV) {
+            Err(_) => Ok(CaptionBackend::Fast),
+            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
+                "" | "fast" => Ok(CaptionBackend::Fast),
+                "candle" => Ok(CaptionBackend::Candle),
+                other => candle_core::bail!("{}={other:?}: expected \"fast\" or \"candle\"", Self::ENV),
+            },
+        }
+    }
+}
+
+/// Eval-mode copies of the caption encoder and decoder.
+#[derive(Debug, Clone)]
+pub struct FastCaption {
+    pub encoder: FastEncoder,
+    pub decoder: FastDecoder,
+}
+
+impl FastCaption {
+    pub fn new(encoder: &CaptionEncoder, decoder: &MeshedDecoder) -> Result<Self> {
+        Ok(Self { encoder: FastEncoder::new(encoder)?, decoder: FastDecoder::new(decoder)? })
+    }
+
+    /// Beam search of SPEC §4.6 (the same search as the candle path, `beam::search`).
+    pub fn beam_search(&self, enc: &Tensor, enc_mask: &Tensor, beam_size: usize, max_steps: usize, bos: u32, eos: u32) -> Result<Vec<(Vec<u32>, f32)>> {
+        let v = self.decoder.vocab_size();
+        beam::check_args(v, beam_size, max_steps)?;
+        let mut stepper = FastStepper { decoder: &self.decoder, state: self.decoder.start(enc, enc_mask)? };
+        beam::search(&mut stepper, v, beam_size, max_steps, bos, eos)
+    }
+}
+
+struct FastStepper<'a> {
+    decoder: &'a FastDecoder,
+    state: FastDecoderState,
+}
+
+impl StepDecoder for FastStepper<'_> {
+    fn rows(&self) -> usize {
+        self.state.rows()
+    }
+
+    fn step_log_probs(&mut self, tokens: &[u32]) -> Result<Vec<f32>> {
+        let mut logits = self.decoder.step(&mut self.state, tokens)?;
+        ops::log_softmax_rows(&mut logits, self.decoder.vocab_size());
+        Ok(logits)
+    }
+
+    fn select_rows(&mut self, parents: &[u32]) -> Result<()> {
+        self.state.select_rows(parents)
+    }
+}
