@@ -36,16 +36,16 @@ impl FastDecoderLayer {
     fn new(layer: &DecoderLayer) -> Result<Self> {
         let (sa, ea) = (&layer.self_att.attention, &layer.enc_att.attention);
         Ok(Self {
-            self_qkv: Dense::concat(&[&sa.fc_q, &sa.fc_k, &sa.fc_v])?,
-            self_o: Dense::new(&sa.fc_o)?,
+            self_qkv: Dense::concat(&[&sa.fc_q, &sa.fc_k, &sa.fc_v])?.packed(),
+            self_o: Dense::new(&sa.fc_o)?.packed(),
             self_norm: Norm::new(&layer.self_att.layer_norm)?,
-            enc_q: Dense::new(&ea.fc_q)?,
+            enc_q: Dense::new(&ea.fc_q)?.packed(),
             enc_kv: Dense::concat(&[&ea.fc_k, &ea.fc_v])?,
-            enc_o: Dense::new(&ea.fc_o)?,
+            enc_o: Dense::new(&ea.fc_o)?.packed(),
             enc_norm: Norm::new(&layer.enc_att.layer_norm)?,
-            gates: layer.fc_alpha.iter().map(Dense::new).collect::<Result<_>>()?,
-            ff1: Dense::new(&layer.pwff.fc1)?,
-            ff2: Dense::new(&layer.pwff.fc2)?,
+            gates: layer.fc_alpha.iter().map(|g| Ok(Dense::new(g)?.packed())).collect::<Result<_>>()?,
+            ff1: Dense::new(&layer.pwff.fc1)?.packed(),
+            ff2: Dense::new(&layer.pwff.fc2)?.packed(),
             ff_norm: Norm::new(&layer.pwff.layer_norm)?,
         })
     }
@@ -110,7 +110,7 @@ impl FastDecoder {
             word_emb: values(&dec.word_emb)?,
             pos_emb: values(&dec.pos_emb)?,
             layers: dec.layers.iter().map(FastDecoderLayer::new).collect::<Result<_>>()?,
-            fc: Dense::new(&dec.fc)?,
+            fc: Dense::new(&dec.fc)?.packed(),
             vocab: dec.vocab_size(),
             d_model: dec.d_model,
             heads,

@@ -11,6 +11,8 @@ use crate::model::caption::encoder::{CaptionEncoder, EncoderLayer};
 use crate::model::cbs;
 use crate::model::config::EncoderMask;
 
+/// The layers run after the mask is taken, so they use the few-row kernel (rounding-level
+/// differences from candle); the input stage before the mask does not (see `pad_mask`).
 #[derive(Debug, Clone)]
 struct FastEncoderLayer {
     /// `fc_q | fc_k | fc_v` of `mhatt`.
@@ -27,11 +29,11 @@ impl FastEncoderLayer {
     fn new(layer: &EncoderLayer) -> Result<Self> {
         let a = &layer.mhatt.attention;
         Ok(Self {
-            qkv: Dense::concat(&[&a.fc_q, &a.fc_k, &a.fc_v])?,
-            o: Dense::new(&a.fc_o)?,
+            qkv: Dense::concat(&[&a.fc_q, &a.fc_k, &a.fc_v])?.packed(),
+            o: Dense::new(&a.fc_o)?.packed(),
             att_norm: Norm::new(&layer.mhatt.layer_norm)?,
-            ff1: Dense::new(&layer.pwff.fc1)?,
-            ff2: Dense::new(&layer.pwff.fc2)?,
+            ff1: Dense::new(&layer.pwff.fc1)?.packed(),
+            ff2: Dense::new(&layer.pwff.fc2)?.packed(),
             ff_norm: Norm::new(&layer.pwff.layer_norm)?,
             heads: a.heads,
         })

@@ -6,6 +6,7 @@
 
 use candle_core::{DType, Result, Tensor};
 
+use super::small_gemm::PackedWeight;
 use crate::model::caption::layers::{LayerNorm, Linear, LN_EPS};
 use crate::model::kernels::simd::simd_fn;
 
@@ -18,13 +19,16 @@ pub fn values(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()
 }
 
-/// `y = x W + b` on row-major buffers: `Wᵀ` `[k, n]` contiguous, bias `[n]`.
+/// `y = x W + b` on row-major buffers: `Wᵀ` `[k, n]` contiguous, bias `[n]`; optionally
+/// with the weight packed for the few-row kernel ([`Dense::packed`]).
 #[derive(Debug, Clone)]
 pub struct Dense {
+    /// Empty once packed.
     wt: Vec<f32>,
     bias: Option<Vec<f32>>,
     k: usize,
     n: usize,
+    packed: Option<PackedWeight>,
 }
 
 impl Dense {
@@ -56,7 +60,19 @@ impl Dense {
         }
         let any_bias = cols.iter().any(|c| c.3);
         let bias = any_bias.then(|| cols.iter().flat_map(|c| c.1.iter().copied()).collect());
-        Ok(Self { wt, bias, k, n })
+        Ok(Self { wt, bias, k, n, packed: None })
+    }
+
+    /// The same layer on the few-row kernel of [`small_gemm`](super::small_gemm) where this
+    /// CPU has it (AVX-512). Its sums are ordered differently from `gemm`'s, so results differ
+    /// from candle's by rounding: fine for the decoder, not for the encoder, whose outputs feed
+    /// the reference mask's exact-zero test (see `encoder.rs`).
+    pub fn packed(mut self) -> Self {
+        if PackedWeight::available() {
+            self.packed = Some(PackedWeight::new(&self.wt, self.k, self.n));
+            self.wt = Vec::new();
+        }
+        self
     }
 
     pub fn new(linear: &Linear) -> Result<Self> {
@@ -74,6 +90,12 @@ impl Dense {
     /// `out = x W + b` for the `m` rows of `x` (`[m, k]`); `out` is resized to `[m, n]`.
     pub fn forward(&self, x: &[f32], m: usize, out: &mut Vec<f32>) {
         assert_eq!(x.len(), m * self.k, "fast caption: linear input is not [{m}, {}]", self.k);
+        if let Some(p) = &self.packed {
+            out.clear();
+            out.resize(m * self.n, 0.0);
+            p.forward(x, m, self.bias.as_deref(), out);
+            return;
+        }
         out.clear();
         match &self.bias {
             Some(b) => (0..m).for_each(|_| out.extend_from_slice(b)),

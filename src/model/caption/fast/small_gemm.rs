@@ -1,0 +1,178 @@
+//! `y = x W + b` for a few rows (a beam step has 5 per sample) against a fixed weight. At that
+//! shape the product is bound by reading the weight, not by arithmetic: the decoder streams
+//! ~3.7 MB of weights per layer per step. A general GEMM re-packs the weight on every call,
+//! which doubles that traffic; here it is packed once, at load, into panels of 64 columns
+//! (`[panel][k][64]`, contiguous), and an AVX-512 kernel keeps up to 6 rows × 64 outputs in
+//! registers while it reads each panel once, front to back.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+/// Output columns per panel: four 16-lane registers.
+pub const PANEL: usize = 64;
+/// Rows kept in registers at once (6 × 4 accumulators + 4 weight registers ≤ 32).
+const MAX_ROWS: usize = 6;
+/// Products with at least this many panels are split over two threads (a beam step's
+/// 256-wide layers have 4; the vocabulary projection has 1).
+pub const PARALLEL_MIN_PANELS: usize = 4;
+
+/// A `[k, n]` weight packed in column panels, the last one zero-padded.
+#[derive(Debug, Clone)]
+pub struct PackedWeight {
+    data: Vec<f32>,
+    k: usize,
+    n: usize,
+}
+
+impl PackedWeight {
+    /// From `Wᵀ` `[k, n]` row-major.
+    pub fn new(wt: &[f32], k: usize, n: usize) -> Self {
+        assert_eq!(wt.len(), k * n);
+        let panels = n.div_ceil(PANEL);
+        let mut data = vec![0f32; panels * k * PANEL];
+        for p in 0..panels {
+            let cols = (n - p * PANEL).min(PANEL);
+            for row in 0..k {
+                let dst = &mut data[(p * k + row) * PANEL..(p * k + row) * PANEL + cols];
+                dst.copy_from_slice(&wt[row * n + p * PANEL..row * n + p * PANEL + cols]);
+            }
+        }
+        Self { data, k, n }
+    }
+
+    /// Whether this CPU runs the packed kernel (else the caller uses a general GEMM).
+    pub fn available() -> bool {
+        crate::model::kernels::simd::simd_level() == crate::model::kernels::simd::SimdLevel::Avx512
+    }
+
+    /// `out[m, n] = x[m, k] W + bias` (bias `[n]` or none). Only call when [`Self::available`].
+    /// With several rayon threads and at least [`PARALLEL_MIN_PANELS`] panels, two threads
+    /// take half the panels each (each streams half the weight). Call it from inside the pool
+    /// (see `FastCaption::beam_search`): a join from outside costs a thread hand-off each time.
+    pub fn forward(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32]) {
+        assert!(Self::available(), "packed kernel needs AVX-512");
+        assert_eq!(x.len(), m * self.k);
+        assert_eq!(out.len(), m * self.n);
+        if let Some(b) = bias {
+            assert_eq!(b.len(), self.n);
+        }
+        let panels = self.n.div_ceil(PANEL);
+        let dst = OutPtr(out.as_mut_ptr());
+        // SAFETY (both arms): AVX-512 is available and the sizes are as the kernel expects
+        // (asserted above); the two halves write disjoint column ranges of `out`.
+        if panels >= PARALLEL_MIN_PANELS && rayon::current_num_threads() > 1 {
+            let half = panels / 2;
+            rayon::join(|| unsafe { self.panels(x, m, bias, dst, 0..half) }, || unsafe { self.panels(x, m, bias, dst, half..panels) });
+        } else {
+            unsafe { self.panels(x, m, bias, dst, 0..panels) }
+        }
+    }
+
+    /// Rows in blocks of ≤ [`MAX_ROWS`] through the given panels.
+    unsafe fn panels(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: OutPtr, panels: std::ops::Range<usize>) {
+        let mut r0 = 0;
+        while r0 < m {
+            let rows = (m - r0).min(MAX_ROWS);
+            let xs = &x[r0 * self.k..(r0 + rows) * self.k];
+            let o = out.0.add(r0 * self.n);
+            #[cfg(target_arch = "x86_64")]
+            match rows {
+                6 => self.rows_avx512::<6>(xs, bias, o, panels.clone()),
+                5 => self.rows_avx512::<5>(xs, bias, o, panels.clone()),
+                4 => self.rows_avx512::<4>(xs, bias, o, panels.clone()),
+                3 => self.rows_avx512::<3>(xs, bias, o, panels.clone()),
+                2 => self.rows_avx512::<2>(xs, bias, o, panels.clone()),
+                _ => self.rows_avx512::<1>(xs, bias, o, panels.clone()),
+            }
+            r0 += rows;
+        }
+    }
+
+    /// `R` rows (`x` `[R, k]`, `out` their `[R, n]` output rows) through `panels`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn rows_avx512<const R: usize>(&self, x: &[f32], bias: Option<&[f32]>, out: *mut f32, panels: std::ops::Range<usize>) {
+        let (k, n) = (self.k, self.n);
+        let mut tile = [0f32; MAX_ROWS * PANEL];
+        for p in panels {
+            let w = self.data.as_ptr().add(p * k * PANEL);
+            let mut acc = [[_mm512_setzero_ps(); 4]; R];
+            for kk in 0..k {
+                let wk = w.add(kk * PANEL);
+                let w0 = _mm512_loadu_ps(wk);
+                let w1 = _mm512_loadu_ps(wk.add(16));
+                let w2 = _mm512_loadu_ps(wk.add(32));
+                let w3 = _mm512_loadu_ps(wk.add(48));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xb = _mm512_set1_ps(*x.get_unchecked(r * k + kk));
+                    a[0] = _mm512_fmadd_ps(xb, w0, a[0]);
+                    a[1] = _mm512_fmadd_ps(xb, w1, a[1]);
+                    a[2] = _mm512_fmadd_ps(xb, w2, a[2]);
+                    a[3] = _mm512_fmadd_ps(xb, w3, a[3]);
+                }
+            }
+            let c0 = p * PANEL;
+            let cols = (n - c0).min(PANEL);
+            for (r, a) in acc.iter().enumerate() {
+                let t = tile.as_mut_ptr().add(r * PANEL);
+                for (j, v) in a.iter().enumerate() {
+                    _mm512_storeu_ps(t.add(16 * j), *v);
+                }
+                let dst = std::slice::from_raw_parts_mut(out.add(r * n + c0), cols);
+                let src = &tile[r * PANEL..r * PANEL + cols];
+                match bias {
+                    Some(b) => {
+                        for ((d, &s), &b) in dst.iter_mut().zip(src).zip(&b[c0..c0 + cols]) {
+                            *d = s + b;
+                        }
+                    }
+                    None => dst.copy_from_slice(src),
+                }
+            }
+        }
+    }
+}
+
+/// The output pointer shared by the two halves of a split product (disjoint columns).
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: the halves write disjoint elements; `forward` outlives both (rayon::join).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against a plain triple loop, for row counts across the 6-row blocking and column counts
+    /// that leave a partial panel (the vocabulary's 41).
+    #[test]
+    fn matches_naive_product() {
+        if !PackedWeight::available() {
+            eprintln!("no AVX-512 on this CPU: the packed kernel is not used here");
+            return;
+        }
+        let mut state = 7u32;
+        let mut next = move || {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        for (m, k, n) in [(1, 8, 41), (5, 256, 768), (7, 33, 64), (13, 64, 130), (6, 512, 256)] {
+            let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
+            let wt: Vec<f32> = (0..k * n).map(|_| next()).collect();
+            let bias: Vec<f32> = (0..n).map(|_| next()).collect();
+            let packed = PackedWeight::new(&wt, k, n);
+            for b in [None, Some(bias.as_slice())] {
+                let mut out = vec![f32::NAN; m * n];
+                packed.forward(&x, m, b, &mut out);
+                for r in 0..m {
+                    for c in 0..n {
+                        let want: f64 = (0..k).map(|i| x[r * k + i] as f64 * wt[i * n + c] as f64).sum::<f64>() + b.map_or(0.0, |b| b[c] as f64);
+                        let got = out[r * n + c] as f64;
+                        assert!((got - want).abs() < 1e-4 * (1.0 + want.abs()), "m {m} k {k} n {n} [{r}, {c}]: {got} vs {want}");
+                    }
+                }
+            }
+        }
+    }
+}
