@@ -74,8 +74,8 @@ impl CaptionModel {
 
     /// `feats` `[B, regions, d_in]` (zero-padded), `n_boxes` per sample (read only by
     /// `EncoderMask::BoxCount`) → encoder levels `[B, layers, regions, d_model]` and the
-    /// key mask `[B, 1, 1, regions]` (u8, 1 = masked).
-    /// Eval mode on inputs that need no gradient runs the fast path when it is in use.
+    /// key mask `[B, 1, 1, regions]` (u8, 1 = masked). Eval mode on inputs that need no
+    /// gradient runs the fast path when it is in use.
     pub fn encode(&self, feats: &Tensor, n_boxes: &[usize], train: bool) -> Result<(Tensor, Tensor)> {
         match &self.fast {
             Some(fast) if !train && !feats.track_op() => fast.encoder.forward(feats, n_boxes),
