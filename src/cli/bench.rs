@@ -145,6 +145,9 @@ pub struct ServerArgs {
     /// frame stored, by design).
     #[arg(long, conflicts_with = "data_dir")]
     pub sessions_in_memory: bool,
+    /// Precision of the in-process server's extractor (bf16: AMX, refused where missing).
+    #[arg(long, value_enum, default_value = "f32")]
+    pub dtype: BenchDtype,
     #[arg(long)]
     pub json: bool,
 }
@@ -240,6 +243,7 @@ fn server(a: ServerArgs) -> anyhow::Result<()> {
             (None, true) => SessionStore::Memory,
             (None, false) => SessionStore::TempFolder,
         },
+        dtype: a.dtype,
     };
     let report = crate::bench::server::run(&opts)?;
     if a.json {
