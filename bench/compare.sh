@@ -38,7 +38,7 @@ mkdir -p "$WORKDIR"
 [[ -f "$WORKDIR/crop/model.safetensors" ]] || "$SURGSCENE" init --variant crop --seed 1 --out "$WORKDIR/crop"
 [[ -f "$WORKDIR/frame/model.safetensors" ]] || "$SURGSCENE" init --variant frame --seed 1 --out "$WORKDIR/frame"
 
-stamp="$(date -u +%Y-%m-%d)"
+stamp="$(date -u +%Y-%m-%d-%H%M)"
 "$PYTHON" bench/peers.py --surgscene "$SURGSCENE" --weights-crop "$WORKDIR/crop" --weights-frame "$WORKDIR/frame" \
   --workdir "$WORKDIR" --out-md "bench/results/compare-$stamp.md" --out-json "bench/results/compare-$stamp.json" "$@"
 echo "wrote bench/results/compare-$stamp.md" >&2
