@@ -99,6 +99,36 @@ fn reference_epilogue(conv: &Tensor, bias: &Tensor, res: &Tensor, with_res: bool
 /// The (relu, residual, output border) combinations every conv case runs with.
 const EPILOGUES: [(bool, bool, usize); 4] = [(false, false, 1), (true, true, 1), (true, false, 0), (false, true, 2)];
 
+/// Every case × every epilogue: the fast conv (f32, or bf16 on AMX) against candle's conv2d
+/// of the same (possibly pre-rounded) operands, within `tol` of the largest value, with a
+/// zero border (the next conv reads it as its padding). The input border is wider than the
+/// padding, as the shortcut sees it.
+fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16: bool) {
+    for (i, c) in cases.iter().enumerate() {
+        let (x, wt, bias, conv, res) = case_tensors(c, round);
+        let (_, _, oh, ow) = conv.dims4().unwrap();
+        let xin = PaddedNhwc::from_nchw(&x, c.pad.max(1)).unwrap();
+        let mut fast = ConvWeights::from_oihw(&wt, Some(&bias), c.stride, c.pad).unwrap();
+        let xb = bf16.then(|| {
+            fast.enable_bf16().unwrap();
+            Bf16Map::from_f32(&xin)
+        });
+        for (relu, with_res, out_pad) in EPILOGUES {
+            let resp = PaddedNhwc::from_nchw(&res, out_pad).unwrap();
+            let ep = Epilogue { residual: with_res.then_some(&resp), relu };
+            let got = match &xb {
+                Some(xb) => fast.forward_bf16(&xin, xb, ep, out_pad).unwrap(),
+                None => fast.forward(&xin, ep, out_pad).unwrap(),
+            };
+            assert_eq!((got.h, got.w, got.c, got.pad), (oh, ow, c.cout, out_pad));
+            let want = reference_epilogue(&conv, &bias, &res, with_res, relu);
+            let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
+            assert!(d <= tol, "case {i} (relu {relu}, residual {with_res}, out_pad {out_pad}): rel diff {d}");
+            assert_eq!(border_max(&got), 0.0, "case {i}: non-zero border");
+        }
+    }
+}
+
 #[test]
 fn conv_matches_candle_conv2d_with_fused_epilogue() {
     let cases = [
@@ -113,25 +143,7 @@ fn conv_matches_candle_conv2d_with_fused_epilogue() {
         Case { batch: 3, cin: 3, cout: 8, h: 10, w: 9, k: 3, stride: 1, pad: 1 },
         Case { batch: 1, cin: 8, cout: 8, h: 6, w: 8, k: 3, stride: 1, pad: 0 },
     ];
-    for (i, c) in cases.iter().enumerate() {
-        let (x, wt, bias, conv, res) = case_tensors(c, |t| t.clone());
-        let (_, _, oh, ow) = conv.dims4().unwrap();
-        // Input border wider than the padding (as the shortcut sees it), and several output borders.
-        let in_pad = c.pad.max(1);
-        let xin = PaddedNhwc::from_nchw(&x, in_pad).unwrap();
-        let fast = ConvWeights::from_oihw(&wt, Some(&bias), c.stride, c.pad).unwrap();
-        for (relu, with_res, out_pad) in EPILOGUES {
-            let resp = PaddedNhwc::from_nchw(&res, out_pad).unwrap();
-            let ep = Epilogue { residual: with_res.then_some(&resp), relu };
-            let got = fast.forward(&xin, ep, out_pad).unwrap();
-            assert_eq!((got.h, got.w, got.c, got.pad), (oh, ow, c.cout, out_pad));
-            let want = reference_epilogue(&conv, &bias, &res, with_res, relu);
-            let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
-            assert!(d <= TOL, "case {i} (relu {relu}, residual {with_res}, out_pad {out_pad}): rel diff {d}");
-            // The border stays zero: the next conv reads it as its padding.
-            assert_eq!(border_max(&got), 0.0, "case {i}: non-zero border");
-        }
-    }
+    check_conv_cases(&cases, |t| t.clone(), TOL, false);
 }
 
 #[test]
@@ -301,24 +313,7 @@ fn bf16_conv_equals_f32_conv_of_rounded_operands() {
         // Wide input channels (many K chunks).
         Case { batch: 1, cin: 128, cout: 32, h: 6, w: 19, k: 3, stride: 1, pad: 1 },
     ];
-    for (i, c) in cases.iter().enumerate() {
-        let (x, wt, bias, conv, res) = case_tensors(c, round_bf16);
-        let (_, _, oh, ow) = conv.dims4().unwrap();
-        let xin = PaddedNhwc::from_nchw(&x, c.pad.max(1)).unwrap();
-        let xb = Bf16Map::from_f32(&xin);
-        let mut fast = ConvWeights::from_oihw(&wt, Some(&bias), c.stride, c.pad).unwrap();
-        fast.enable_bf16().unwrap();
-        for (relu, with_res, out_pad) in EPILOGUES {
-            let resp = PaddedNhwc::from_nchw(&res, out_pad).unwrap();
-            let ep = Epilogue { residual: with_res.then_some(&resp), relu };
-            let got = fast.forward_bf16(&xin, &xb, ep, out_pad).unwrap();
-            assert_eq!((got.h, got.w, got.c, got.pad), (oh, ow, c.cout, out_pad));
-            let want = reference_epilogue(&conv, &bias, &res, with_res, relu);
-            let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
-            assert!(d <= 1e-5, "case {i} (relu {relu}, residual {with_res}, out_pad {out_pad}): rel diff {d}");
-            assert_eq!(border_max(&got), 0.0, "case {i}: non-zero border");
-        }
-    }
+    check_conv_cases(&cases, round_bf16, 1e-5, true);
 }
 
 #[test]

@@ -155,12 +155,13 @@ fn compare(a: &Report, b: &Report, r: &mut PrecisionReport, prob_sum: &mut f64, 
 
 pub fn render_text(r: &PrecisionReport) -> String {
     let pct = |n: usize| 100.0 * n as f64 / r.frames.max(1) as f64;
-    let mut s = format!("{:?} vs f32 on {} synthetic frames ({} edges), weights {}\n", r.dtype, r.frames, r.edges, r.weights);
+    let dtype = format!("{:?}", r.dtype).to_lowercase();
+    let mut s = format!("{dtype} vs f32 on {} synthetic frames ({} edges), weights {}\n", r.frames, r.edges, r.weights);
     s += &format!("frames with a changed label:   {:>5} ({:.2}%)\n", r.frames_label_changed, pct(r.frames_label_changed));
     s += &format!("frames with a changed caption: {:>5} ({:.2}%)\n", r.frames_caption_changed, pct(r.frames_caption_changed));
     s += &format!("frames changed (either):       {:>5} ({:.2}%)\n", r.frames_changed, 100.0 * r.share_changed);
     s += &format!("interaction probabilities: max |Δp| {:.2e}, mean |Δp| {:.2e}\n", r.max_prob_diff, r.mean_prob_diff);
-    s += &format!("extractor median: f32 {:.2} ms, {:?} {:.2} ms\n", r.extractor_ms_f32, r.dtype, r.extractor_ms_reduced);
+    s += &format!("extractor median: f32 {:.2} ms, {dtype} {:.2} ms\n", r.extractor_ms_f32, r.extractor_ms_reduced);
     for e in &r.examples {
         s += &format!("  changed: {e}\n");
     }

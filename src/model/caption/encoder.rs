@@ -129,19 +129,23 @@ impl CaptionEncoder {
             // The reference tests the post-LayerNorm rows for an exact zero sum, which in
             // practice masks nothing; reproduced for parity (SPEC §9.3).
             EncoderMask::Reference => h.sum(D::Minus1)?.eq(0f64)?.reshape((b, 1, 1, r)),
-            EncoderMask::BoxCount => {
-                if n_boxes.len() != b {
-                    bail!("caption encoder: n_boxes has {} entries for a batch of {b}", n_boxes.len());
-                }
-                let mut m = Vec::with_capacity(b * r);
-                for (i, &n) in n_boxes.iter().enumerate() {
-                    if n == 0 || n > r {
-                        bail!("caption encoder: n_boxes[{i}] = {n}, must be in 1..={r}");
-                    }
-                    m.extend((0..r).map(|j| u8::from(j >= n)));
-                }
-                Tensor::from_vec(m, (b, 1, 1, r), h.device())
-            }
+            EncoderMask::BoxCount => Tensor::from_vec(box_count_mask(n_boxes, b, r)?, (b, 1, 1, r), h.device()),
         }
     }
+}
+
+/// The box-count padding mask, `[b·r]` row-major: 1 for the region slots past each sample's
+/// `n_boxes` (shared by the candle and the fast encoder).
+pub(crate) fn box_count_mask(n_boxes: &[usize], b: usize, r: usize) -> Result<Vec<u8>> {
+    if n_boxes.len() != b {
+        bail!("caption encoder: n_boxes has {} entries for a batch of {b}", n_boxes.len());
+    }
+    let mut m = Vec::with_capacity(b * r);
+    for (i, &n) in n_boxes.iter().enumerate() {
+        if n == 0 || n > r {
+            bail!("caption encoder: n_boxes[{i}] = {n}, must be in 1..={r}");
+        }
+        m.extend((0..r).map(|j| u8::from(j >= n)));
+    }
+    Ok(m)
 }

@@ -177,19 +177,7 @@ impl FastEncoder {
                 let sums = Tensor::from_slice(h, (b * r, d), &candle_core::Device::Cpu)?.sum(D::Minus1)?;
                 Ok(values(&sums)?.iter().map(|&s| u8::from(s == 0.0)).collect())
             }
-            EncoderMask::BoxCount => {
-                if n_boxes.len() != b {
-                    bail!("caption encoder: n_boxes has {} entries for a batch of {b}", n_boxes.len());
-                }
-                let mut m = Vec::with_capacity(b * r);
-                for (i, &n) in n_boxes.iter().enumerate() {
-                    if n == 0 || n > r {
-                        bail!("caption encoder: n_boxes[{i}] = {n}, must be in 1..={r}");
-                    }
-                    m.extend((0..r).map(|j| u8::from(j >= n)));
-                }
-                Ok(m)
-            }
+            EncoderMask::BoxCount => crate::model::caption::encoder::box_count_mask(n_boxes, b, r),
         }
     }
 }
