@@ -3,9 +3,10 @@
 //! region features of 3 boxes, one frame at a time (as `MtlModel::infer` runs them).
 //!
 //! ```text
-//! RAYON_NUM_THREADS=2 cargo run --release --example caption_speed -- [weights_dir] [rounds] [fast|candle|both]
+//! RAYON_NUM_THREADS=2 cargo run --release --example caption_speed -- [weights_dir] [rounds] [fast|candle|both|half]
 //! ```
-//! Prints the median and p95 ms of each stage per backend and the speed-up.
+//! Prints the median and p95 ms of each stage per backend and the speed-up. `half`: the fast
+//! path with f32 and with f16 decoder weights (the reduced precision of `--precision bf16`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -31,15 +32,17 @@ fn main() -> anyhow::Result<()> {
     let model = CaptionModel::new(&cfg.caption, cfg.feature_dim(), cfg.vocab.len(), vb.pp("caption"))?;
     let which = args.get(3).map(String::as_str).unwrap_or("both");
     let backends = match which {
-        "fast" => vec![CaptionBackend::Fast],
-        "candle" => vec![CaptionBackend::Candle],
-        _ => vec![CaptionBackend::Fast, CaptionBackend::Candle],
+        "fast" => vec![(CaptionBackend::Fast, false)],
+        "candle" => vec![(CaptionBackend::Candle, false)],
+        "half" => vec![(CaptionBackend::Fast, false), (CaptionBackend::Fast, true)],
+        _ => vec![(CaptionBackend::Fast, false), (CaptionBackend::Candle, false)],
     };
     let mut models = Vec::new();
-    for backend in backends {
+    for (backend, half) in backends {
         let mut m = model.clone();
         m.set_backend(backend)?;
-        models.push((backend, m));
+        let name = if half && m.set_half_decoder_weights(true)? { "Fast-f16".to_string() } else { format!("{backend:?}") };
+        models.push((name, m));
     }
     let (r, d_in, n) = (cfg.caption.regions, cfg.feature_dim(), 3);
     let mut state = 0x2545_f491_4f6c_dd1du64;
@@ -70,13 +73,13 @@ fn main() -> anyhow::Result<()> {
     println!("threads {} | {} rounds, interleaved", rayon::current_num_threads(), rounds);
     println!("{:<8} {:>12} {:>12} {:>12} {:>12}", "backend", "enc p50", "enc p95", "beam p50", "beam p95");
     let mut p50 = Vec::new();
-    for ((backend, _), (enc, beam)) in models.iter().zip(times.iter_mut()) {
+    for ((name, _), (enc, beam)) in models.iter().zip(times.iter_mut()) {
         let row = (quantile(enc, 0.5), quantile(enc, 0.95), quantile(beam, 0.5), quantile(beam, 0.95));
-        println!("{:<8} {:>12.3} {:>12.3} {:>12.3} {:>12.3}", format!("{backend:?}"), row.0, row.1, row.2, row.3);
+        println!("{:<8} {:>12.3} {:>12.3} {:>12.3} {:>12.3}", name, row.0, row.1, row.2, row.3);
         p50.push(row);
     }
     if p50.len() == 2 {
-        println!("speed-up (candle p50 / fast p50): encoder {:.1}x, beam search {:.1}x", p50[1].0 / p50[0].0, p50[1].2 / p50[0].2);
+        println!("p50 ratio {} / {}: encoder {:.2}x, beam search {:.2}x", models[1].0, models[0].0, p50[1].0 / p50[0].0, p50[1].2 / p50[0].2);
     }
     Ok(())
 }

@@ -111,10 +111,9 @@ fn check_steps(candle: &CaptionModel, fast: &CaptionModel, enc: &Tensor, mask: &
     }
 }
 
-#[test]
-fn default_weights_fast_path_equals_candle() {
-    let (cfg, model) = load_caption("weights");
-    let (candle, fast) = both(&model);
+/// Region features for the default model: 8 synthetic frames through its extractor, then 16
+/// random sets of several scales and box counts. `(features [1, regions, d_in], boxes, what)`.
+fn default_model_inputs(cfg: &ModelConfig) -> Vec<(Tensor, usize, String)> {
     let (regions, d_in) = (cfg.caption.regions, cfg.feature_dim());
     let mut inputs: Vec<(Tensor, usize, String)> = Vec::new();
     // Real region features: synthetic frames through the default model's extractor.
@@ -137,6 +136,14 @@ fn default_weights_fast_path_equals_candle() {
         let scale = [0.5f32, 2.0, 4.0][i % 3];
         inputs.push((random_features(n, regions, d_in, scale, &mut rng), n, format!("random features {i} ({n} rows, scale {scale})")));
     }
+    inputs
+}
+
+#[test]
+fn default_weights_fast_path_equals_candle() {
+    let (cfg, model) = load_caption("weights");
+    let (candle, fast) = both(&model);
+    let inputs = default_model_inputs(&cfg);
     let mut captions = std::collections::BTreeSet::new();
     for (feats, n, what) in &inputs {
         captions.insert(check_input(&candle, &fast, &cfg, cfg.eos_idx(), feats, *n, what));
@@ -154,6 +161,48 @@ fn default_weights_fast_path_equals_candle() {
         assert!((g.1 - w.1).abs() <= TOL, "batched sample {s}: {} vs {}", g.1, w.1);
     }
     check_steps(&candle, &fast, &enc.i(0..4).unwrap(), &mask.i(0..4).unwrap(), 12, 5);
+}
+
+/// Reduced precision (`MtlModel::set_precision(Bf16)`): the beam search's decoder streams f16
+/// weights. Its logits move by the weights' rounding only, the best beam stays the same on
+/// almost every input, and switching back restores the exact f32 path.
+#[test]
+fn default_weights_half_decoder_stays_close_to_f32() {
+    let (cfg, model) = load_caption("weights");
+    let (candle, fast) = both(&model);
+    let mut half = fast.clone();
+    if !half.set_half_decoder_weights(true).unwrap() {
+        eprintln!("no AVX-512 on this CPU: the decoder streams f32 weights only");
+        return;
+    }
+    let inputs = default_model_inputs(&cfg);
+    let all = Tensor::cat(&inputs.iter().map(|i| &i.0).collect::<Vec<_>>(), 0).unwrap();
+    let ns: Vec<usize> = inputs.iter().map(|i| i.1).collect();
+    let (enc, mask) = candle.encode(&all, &ns, false).unwrap();
+    let c = &cfg.caption;
+    let search = |m: &CaptionModel| m.beam_search(&enc, &mask, c.beam_size, c.max_steps, cfg.bos_idx(), cfg.eos_idx()).unwrap();
+    let (want, got) = (search(&fast), search(&half));
+    let changed = want.iter().zip(&got).filter(|(w, g)| w.0 != g.0).count();
+    let worst_score = want.iter().zip(&got).filter(|(w, g)| w.0 == g.0).map(|(w, g)| (w.1 - g.1).abs()).fold(0f32, f32::max);
+    eprintln!("f16 decoder weights: {changed} of {} captions changed; same-caption scores within {worst_score:.2e}", want.len());
+    assert!(changed <= 1, "{changed} of {} captions changed with f16 decoder weights", want.len());
+    assert!(worst_score <= 5e-3, "beam scores moved by {worst_score}");
+    // Step by step: logits close to the f32 decoder's, but not equal (the f16 panels are used).
+    let (fd, hd) = (fast.fast().unwrap(), half.fast().unwrap());
+    let (mut fs, mut hs) = (fd.decoder.start(&enc, &mask).unwrap(), hd.decoder.start(&enc, &mask).unwrap());
+    let mut tokens = vec![cfg.bos_idx(); inputs.len()];
+    let mut worst = 0f32;
+    for t in 0..8 {
+        let lf = fd.decoder.step(&mut fs, &tokens).unwrap();
+        let lh = hd.decoder.step(&mut hs, &tokens).unwrap();
+        worst = worst.max(max_abs_diff_slices(&lf, &lh));
+        tokens = (0..inputs.len() as u32).map(|r| 3 + (r + t) % (cfg.vocab.len() as u32 - 3)).collect();
+    }
+    eprintln!("f16 decoder weights: logits within {worst:.2e} of f32 over 8 steps");
+    assert!(worst > 0.0 && worst <= 1e-2, "f16 decoder logits differ from f32 by {worst}");
+    // And back to f32: the exact fast path again.
+    assert!(!half.set_half_decoder_weights(false).unwrap());
+    assert_eq!(search(&half), want);
 }
 
 #[test]

@@ -162,3 +162,48 @@ fn custom_ops_backward_match_finite_differences() {
     let z = vals(4 * 3, 8);
     check_grad("supcon", &z, &[4, 3], &|t| surgscene::train::losses::supcon(t, &[0, 1, 0, 1], 0.5).unwrap());
 }
+
+/// A server batch shares one beam search (`MtlModel::infer_frames`): each frame's answer must
+/// be exactly what it gets alone, a frame that fails validation fails alone, and the
+/// batch's frames report the shared search's time. In f32 and, where the CPU has AMX, in the
+/// reduced precision too (whose f16 decoder rows must stay independent as well).
+#[test]
+fn a_frame_gets_the_same_answer_alone_and_in_a_batch() {
+    use surgscene::bench::input::{synthetic_frame, Encoding};
+    use surgscene::model::extractor::Precision;
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights");
+    let mut model = surgscene::model::mtl::MtlModel::load(&dir, &Device::Cpu).unwrap();
+    let classes = model.config.node_classes.clone();
+    let frames: Vec<(image::RgbImage, Vec<BoxInput>)> = (0..5)
+        .map(|i| {
+            let f = synthetic_frame(320, 256, 1 + i % 4, Encoding::Png, 3, i, &classes).unwrap();
+            (image::load_from_memory(&f.encoded).unwrap().to_rgb8(), f.boxes)
+        })
+        .collect();
+    let mut precisions = vec![Precision::F32];
+    if surgscene::model::kernels::amx::available().is_ok() {
+        precisions.push(Precision::Bf16);
+    }
+    for p in precisions {
+        model.set_precision(p).unwrap();
+        let alone: Vec<_> = frames.iter().map(|(img, boxes)| model.infer(img, boxes).unwrap()).collect();
+        let captions: std::collections::BTreeSet<_> = alone.iter().map(|r| r.caption.clone()).collect();
+        assert!(captions.len() >= 2, "{p:?}: the frames should not all share one caption");
+        // The batch, with a frame that fails validation (unknown label) in the middle.
+        let bad = vec![BoxInput { label: "no_such_class".into(), bbox: [1., 1., 20., 20.] }];
+        let mut batch: Vec<(&image::RgbImage, &[BoxInput], Option<&Tensor>)> = frames.iter().map(|(i, b)| (i, b.as_slice(), None)).collect();
+        batch.insert(2, (&frames[0].0, bad.as_slice(), None));
+        let mut got = model.infer_frames(&batch);
+        assert_eq!(got.len(), 6);
+        assert!(matches!(got.remove(2), Err(surgscene::model::error::ModelError::Input(_))), "{p:?}: the bad frame fails alone");
+        let got: Vec<_> = got.into_iter().map(Result::unwrap).collect();
+        for (i, (a, b)) in alone.iter().zip(&got).enumerate() {
+            assert_eq!(a.caption, b.caption, "{p:?} frame {i}: caption");
+            assert_eq!(a.nodes.len(), b.nodes.len(), "{p:?} frame {i}: nodes");
+            let edges = |r: &surgscene::protocol::Report| r.edges.iter().map(|e| (e.subject, e.object, e.label.clone(), e.scores.clone())).collect::<Vec<_>>();
+            assert_eq!(edges(a), edges(b), "{p:?} frame {i}: edges and scores");
+        }
+        let shared: Vec<f64> = got.iter().map(|r| r.timings_ms["beam_search"]).collect();
+        assert!(shared.iter().all(|&t| t == shared[0]), "{p:?}: one shared search time, got {shared:?}");
+    }
+}

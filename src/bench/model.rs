@@ -157,9 +157,10 @@ pub struct ModelBenchReport {
 pub fn apply_dtype(model: &mut MtlModel, dtype: BenchDtype) -> anyhow::Result<()> {
     match dtype {
         BenchDtype::F32 => Ok(()),
-        // bf16 products on AMX with f32 accumulation in the extractor's convolutions; the
-        // heads stay f32. An error (not a silent f32 run) where AMX is missing.
-        BenchDtype::Bf16 => model.extractor.set_precision(Precision::Bf16).map_err(|e| anyhow::anyhow!("--dtype bf16: {e}")),
+        // bf16 products on AMX with f32 accumulation in the extractor's convolutions, f16
+        // decoder weights in the beam search (`MtlModel::set_precision`). An error (not a
+        // silent f32 run) where AMX is missing.
+        BenchDtype::Bf16 => model.set_precision(Precision::Bf16).map_err(|e| anyhow::anyhow!("--dtype bf16: {e}")),
         BenchDtype::F16 => anyhow::bail!("--dtype f16: no f16 kernels (this CPU's fast reduced-precision path is AMX bf16); use --dtype bf16 or f32"),
     }
 }

@@ -43,6 +43,9 @@ pub struct PrecisionReport {
     /// Median extractor ms per frame in each precision (same frames, alternating).
     pub extractor_ms_f32: f64,
     pub extractor_ms_reduced: f64,
+    /// Median beam-search ms per frame in each precision (f16 decoder weights when reduced).
+    pub beam_search_ms_f32: f64,
+    pub beam_search_ms_reduced: f64,
     /// First few frames that changed: (domain, sequence, frame, what).
     pub examples: Vec<String>,
 }
@@ -80,10 +83,13 @@ pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
         mean_prob_diff: 0.0,
         extractor_ms_f32: 0.0,
         extractor_ms_reduced: 0.0,
+        beam_search_ms_f32: 0.0,
+        beam_search_ms_reduced: 0.0,
         examples: vec![],
     };
     let (mut prob_sum, mut prob_n) = (0f64, 0usize);
     let (mut ms32, mut ms16) = (vec![], vec![]);
+    let (mut beam32, mut beam16) = (vec![], vec![]);
     let mut seq = 0u32;
     while r.frames < o.frames {
         let domain = if seq % 2 == 0 { Domain::Source } else { Domain::Target };
@@ -106,6 +112,8 @@ pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
             let b = reduced.infer(&f.image, &boxes)?;
             ms32.push(a.timings_ms.get("extractor").copied().unwrap_or(f64::NAN));
             ms16.push(b.timings_ms.get("extractor").copied().unwrap_or(f64::NAN));
+            beam32.push(a.timings_ms.get("beam_search").copied().unwrap_or(f64::NAN));
+            beam16.push(b.timings_ms.get("beam_search").copied().unwrap_or(f64::NAN));
             let what = compare(&a, &b, &mut r, &mut prob_sum, &mut prob_n);
             if let Some(w) = what {
                 if r.examples.len() < 10 {
@@ -120,6 +128,8 @@ pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
     r.mean_prob_diff = if prob_n == 0 { 0.0 } else { (prob_sum / prob_n as f64) as f32 };
     r.extractor_ms_f32 = median(ms32);
     r.extractor_ms_reduced = median(ms16);
+    r.beam_search_ms_f32 = median(beam32);
+    r.beam_search_ms_reduced = median(beam16);
     Ok(r)
 }
 
@@ -162,6 +172,7 @@ pub fn render_text(r: &PrecisionReport) -> String {
     s += &format!("frames changed (either):       {:>5} ({:.2}%)\n", r.frames_changed, 100.0 * r.share_changed);
     s += &format!("interaction probabilities: max |Δp| {:.2e}, mean |Δp| {:.2e}\n", r.max_prob_diff, r.mean_prob_diff);
     s += &format!("extractor median: f32 {:.2} ms, {dtype} {:.2} ms\n", r.extractor_ms_f32, r.extractor_ms_reduced);
+    s += &format!("beam search median: f32 {:.2} ms, {dtype} {:.2} ms\n", r.beam_search_ms_f32, r.beam_search_ms_reduced);
     for e in &r.examples {
         s += &format!("  changed: {e}\n");
     }

@@ -137,7 +137,7 @@ pub fn load_model(dir: &Path, precision: PrecisionArg) -> anyhow::Result<Arc<dyn
     let device = candle_core::Device::Cpu;
     let mut model = crate::model::mtl::MtlModel::load(dir, &device)?;
     if precision != PrecisionArg::F32 {
-        match model.extractor.set_precision(crate::model::extractor::Precision::Bf16) {
+        match model.set_precision(crate::model::extractor::Precision::Bf16) {
             Ok(()) => {}
             Err(e) if precision == PrecisionArg::Bf16 => eprintln!("warning: --precision bf16 unavailable, serving in f32: {e}"),
             Err(e) => tracing::info!("precision auto: f32 ({e})"),

@@ -13,7 +13,7 @@ use crate::engine::model::{FrameInput, FrameModel};
 use crate::model::caption::{tokens_to_caption, CaptionModel};
 use crate::model::config::ModelConfig;
 use crate::model::error::{InputError, ModelError};
-use crate::model::extractor::Extractor;
+use crate::model::extractor::{Extractor, Precision};
 use crate::model::graph::{readout_edges, GraphHead, GraphInput};
 use crate::model::validate::{validate_boxes, ValidBox};
 use crate::protocol::{BoxInput, Edge, ModelInfo, ModelRef, Node, Report};
@@ -45,6 +45,26 @@ pub struct FrameOutput {
     pub timings_ms: BTreeMap<String, f64>,
     /// The caption saw only the first `regions` boxes.
     pub caption_truncated: bool,
+}
+
+/// One frame as `forward_batch` takes it: the image, its validated boxes, and optionally the
+/// extractor input built beforehand (`preprocess`).
+#[derive(Clone, Copy)]
+pub struct FrameRef<'a> {
+    pub image: &'a RgbImage,
+    pub boxes: &'a [ValidBox],
+    pub prepared: Option<&'a Tensor>,
+}
+
+/// A frame between its caption encoder and its beam search.
+struct EncodedFrame {
+    feats: Tensor,
+    enc: Tensor,
+    mask: Tensor,
+    bxs: Vec<[i64; 4]>,
+    classes: Vec<usize>,
+    wh: (u32, u32),
+    timings: BTreeMap<String, f64>,
 }
 
 fn ms(t: Instant) -> f64 {
@@ -86,6 +106,25 @@ impl MtlModel {
         &self.config.name
     }
 
+    /// The model's arithmetic at inference (issue #8). `Bf16` is the reduced-precision mode:
+    /// the extractor's convolutions take bf16 products on AMX, and the beam search's decoder
+    /// streams its weights as f16 (products and sums stay f32 in both). It needs AMX; on an
+    /// error the whole model is left in f32 and the error says why. (On the candle caption
+    /// path, `SURGSCENE_CAPTION=candle`, the decoder stays f32.)
+    pub fn set_precision(&mut self, p: Precision) -> candle_core::Result<()> {
+        self.extractor.set_precision(p)?;
+        if let Err(e) = self.caption.set_half_decoder_weights(p == Precision::Bf16) {
+            let _ = self.extractor.set_precision(Precision::F32);
+            return Err(e);
+        }
+        Ok(())
+    }
+
+    /// The precision set by [`Self::set_precision`] (`F32` unless it succeeded with `Bf16`).
+    pub fn precision(&self) -> Precision {
+        self.extractor.precision()
+    }
+
     /// Validate the boxes of a frame against this model's label set and limits.
     pub fn validate(&self, image: &RgbImage, boxes: &[BoxInput]) -> Result<Vec<ValidBox>, InputError> {
         if image.width() == 0 || image.height() == 0 {
@@ -108,17 +147,51 @@ impl MtlModel {
     /// `forward` with the extractor input built beforehand (`preprocess` of the same frame and
     /// boxes), e.g. by the engine's preparer thread; None builds it here (timed as `preprocess`).
     pub fn forward_prepared(&self, image: &RgbImage, boxes: &[ValidBox], prepared: Option<&Tensor>) -> Result<FrameOutput, ModelError> {
+        self.forward_batch(&[FrameRef { image, boxes, prepared }]).pop().expect("one result per frame")
+    }
+
+    /// The forward pass for several frames (a server batch), one result each, in order. Each
+    /// frame runs the extractor, the caption encoder and the graph on its own; the beam
+    /// searches of all frames run as one, so each step's decoder weights are read once for
+    /// the whole batch instead of once per frame (the search is bound by that traffic). A
+    /// frame's answer does not depend on its batch: the search treats samples independently
+    /// and its products are row by row (checked in `tests/model_consistency.rs`). Each frame's
+    /// `beam_search` timing is the shared search's.
+    pub fn forward_batch(&self, frames: &[FrameRef<'_>]) -> Vec<Result<FrameOutput, ModelError>> {
+        let encoded: Vec<Result<EncodedFrame, ModelError>> = frames.iter().map(|f| self.encode_frame(f)).collect();
+        let ready: Vec<&EncodedFrame> = encoded.iter().filter_map(|e| e.as_ref().ok()).collect();
+        let t = Instant::now();
+        let searched = if ready.is_empty() { Ok(vec![]) } else { self.search(&ready) };
+        let search_ms = ms(t);
+        // A failed joint search is retried frame by frame, so each frame gets its own answer.
+        let mut tokens: Vec<Result<Vec<u32>, ModelError>> = match searched {
+            Ok(all) => all.into_iter().map(Ok).collect(),
+            Err(_) => ready.iter().map(|e| self.search(&[*e]).map(|mut v| v.pop().unwrap_or_default())).collect(),
+        };
+        tokens.reverse();
+        encoded
+            .into_iter()
+            .map(|e| {
+                let e = e?;
+                let tokens = tokens.pop().expect("one search result per encoded frame")?;
+                self.finish_frame(e, tokens, search_ms)
+            })
+            .collect()
+    }
+
+    /// Extractor and caption encoder of one frame: everything before the beam search.
+    fn encode_frame(&self, f: &FrameRef<'_>) -> Result<EncodedFrame, ModelError> {
         let mut timings = BTreeMap::new();
-        let bxs: Vec<[i64; 4]> = boxes.iter().map(|b| b.bbox).collect();
-        let classes: Vec<usize> = boxes.iter().map(|b| b.class).collect();
-        let wh = image.dimensions();
+        let bxs: Vec<[i64; 4]> = f.boxes.iter().map(|b| b.bbox).collect();
+        let classes: Vec<usize> = f.boxes.iter().map(|b| b.class).collect();
+        let wh = f.image.dimensions();
 
         let built;
-        let input = match prepared {
+        let input = match f.prepared {
             Some(t) => t,
             None => {
                 let t = Instant::now();
-                built = self.extractor.preprocess(image, &bxs, &self.device)?;
+                built = self.extractor.preprocess(f.image, &bxs, &self.device)?;
                 timings.insert("preprocess".into(), ms(t));
                 &built
             }
@@ -136,18 +209,31 @@ impl MtlModel {
         let cap_in = if n_cap < regions { cap_in.pad_with_zeros(0, 0, regions - n_cap)? } else { cap_in };
         let (enc, mask) = self.caption.encode(&cap_in.unsqueeze(0)?, &[n_cap], false)?;
         timings.insert("caption_encoder".into(), ms(t));
-        let t = Instant::now();
-        let beams = self.caption.beam_search(
-            &enc,
-            &mask,
-            self.config.caption.beam_size,
-            self.config.caption.max_steps,
-            self.config.bos_idx(),
-            self.config.eos_idx(),
-        )?;
-        let tokens = beams.into_iter().next().map(|b| b.0).unwrap_or_default();
+        Ok(EncodedFrame { feats, enc, mask, bxs, classes, wh, timings })
+    }
+
+    /// One beam search over the given frames' encodings; the best beam's tokens of each.
+    fn search(&self, frames: &[&EncodedFrame]) -> Result<Vec<Vec<u32>>, ModelError> {
+        let cat = |pick: fn(&EncodedFrame) -> &Tensor| -> candle_core::Result<Tensor> {
+            match frames {
+                [one] => Ok(pick(one).clone()),
+                _ => Tensor::cat(&frames.iter().map(|e| pick(e)).collect::<Vec<_>>(), 0),
+            }
+        };
+        let (enc, mask) = (cat(|e| &e.enc)?, cat(|e| &e.mask)?);
+        let c = &self.config.caption;
+        let beams = self.caption.beam_search(&enc, &mask, c.beam_size, c.max_steps, self.config.bos_idx(), self.config.eos_idx())?;
+        if beams.len() != frames.len() {
+            return Err(ModelError::Other(format!("beam search returned {} captions for {} frames", beams.len(), frames.len())));
+        }
+        Ok(beams.into_iter().map(|b| b.0).collect())
+    }
+
+    /// The graph head and the caption text of one frame, after its beam search.
+    fn finish_frame(&self, e: EncodedFrame, tokens: Vec<u32>, search_ms: f64) -> Result<FrameOutput, ModelError> {
+        let EncodedFrame { feats, bxs, classes, wh, mut timings, .. } = e;
         let caption = tokens_to_caption(&tokens, &self.config.vocab, self.config.eos_idx());
-        timings.insert("beam_search".into(), ms(t));
+        timings.insert("beam_search".into(), search_ms);
 
         let t = Instant::now();
         let cls_idx: Vec<u32> = classes.iter().map(|&c| c as u32).collect();
@@ -161,7 +247,7 @@ impl MtlModel {
             tokens,
             caption,
             timings_ms: timings,
-            caption_truncated: bxs.len() > regions,
+            caption_truncated: bxs.len() > self.config.caption.regions,
         })
     }
 
@@ -172,9 +258,35 @@ impl MtlModel {
 
     /// `infer` with the extractor input built beforehand (see `forward_prepared`).
     pub fn infer_prepared(&self, image: &RgbImage, boxes: &[BoxInput], prepared: Option<&Tensor>) -> Result<Report, ModelError> {
+        self.infer_frames(&[(image, boxes, prepared)]).pop().expect("one report per frame")
+    }
+
+    /// Validate, run (one joint beam search, see `forward_batch`) and assemble the `Report`
+    /// of each frame. A frame that fails validation fails alone.
+    pub fn infer_frames(&self, frames: &[(&RgbImage, &[BoxInput], Option<&Tensor>)]) -> Vec<Result<Report, ModelError>> {
         let t0 = Instant::now();
-        let valid = self.validate(image, boxes)?;
-        let out = self.forward_prepared(image, &valid, prepared)?;
+        let valid: Vec<Result<Vec<ValidBox>, ModelError>> =
+            frames.iter().map(|(image, boxes, _)| self.validate(image, boxes).map_err(ModelError::from)).collect();
+        let refs: Vec<FrameRef<'_>> = frames
+            .iter()
+            .zip(&valid)
+            .filter_map(|(&(image, _, prepared), v)| v.as_ref().ok().map(|boxes| FrameRef { image, boxes, prepared }))
+            .collect();
+        let mut outputs = self.forward_batch(&refs);
+        outputs.reverse();
+        frames
+            .iter()
+            .zip(valid)
+            .map(|(&(_, boxes, _), v)| {
+                let valid = v?;
+                let out = outputs.pop().expect("one output per valid frame")?;
+                self.report(boxes, &valid, out, t0)
+            })
+            .collect()
+    }
+
+    /// A frame's `Report` from its forward pass (`t0`: when its model work began).
+    fn report(&self, boxes: &[BoxInput], valid: &[ValidBox], out: FrameOutput, t0: Instant) -> Result<Report, ModelError> {
         // A frame with no instrument has no edges; candle's softmax refuses an empty tensor.
         let probs = if out.edges.is_empty() { vec![] } else { candle_nn::ops::softmax(&out.edge_logits, 1)?.to_vec2::<f32>()? };
         let edges = out
@@ -225,7 +337,7 @@ impl MtlModel {
             vocab_size: self.config.vocab.len(),
             weights_hash: self.weights_hash.clone(),
             caption_regions: self.config.caption.regions,
-            precision: Some(self.extractor.precision().name().into()),
+            precision: Some(self.precision().name().into()),
         }
     }
 }
@@ -248,8 +360,11 @@ impl FrameModel for MtlModel {
         Ok(())
     }
 
+    /// The frames of a batch share one beam search (`forward_batch`).
     fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {
-        frames.iter().map(|f| self.infer_prepared(&f.image, &f.boxes, f.prepared.as_ref())).collect()
+        let refs: Vec<(&RgbImage, &[BoxInput], Option<&Tensor>)> =
+            frames.iter().map(|f| (&f.image, f.boxes.as_slice(), f.prepared.as_ref())).collect();
+        self.infer_frames(&refs)
     }
 }
 

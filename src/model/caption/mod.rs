@@ -67,6 +67,16 @@ impl CaptionModel {
         }
     }
 
+    /// Reduced precision for the beam search: the fast decoder streams its weights in f16
+    /// (`on`) or f32. Returns whether it now does: `false` on the candle path (which is always
+    /// f32) or without AVX-512.
+    pub fn set_half_decoder_weights(&mut self, on: bool) -> Result<bool> {
+        match &mut self.fast {
+            Some(fast) => std::sync::Arc::make_mut(fast).decoder.set_half_weights(on),
+            None => Ok(false),
+        }
+    }
+
     /// The fast path's modules, when [`CaptionBackend::Fast`] is in use.
     pub fn fast(&self) -> Option<&FastCaption> {
         self.fast.as_deref()

@@ -123,6 +123,32 @@ impl FastDecoder {
         self.vocab
     }
 
+    /// Every product of a beam step (the packed layers and the vocabulary projection) streams
+    /// its weight in f16 (`on`) or f32: reduced precision, see `small_gemm`. The encoder-level
+    /// keys/values (`enc_kv`, once per image) stay f32. All or nothing: on an error every layer
+    /// is back in f32. Returns whether the layers now stream f16 (`false` without AVX-512).
+    pub fn set_half_weights(&mut self, on: bool) -> Result<bool> {
+        let result = self.packed_layers_mut().try_fold(true, |all, d| Ok::<_, candle_core::Error>(d.set_half(on)? && all));
+        match result {
+            Ok(all) => Ok(on && all),
+            Err(e) => {
+                self.packed_layers_mut().for_each(|d| {
+                    let _ = d.set_half(false);
+                });
+                Err(e)
+            }
+        }
+    }
+
+    fn packed_layers_mut(&mut self) -> impl Iterator<Item = &mut Dense> {
+        self.layers
+            .iter_mut()
+            .flat_map(|l| {
+                [&mut l.self_qkv, &mut l.self_o, &mut l.enc_q, &mut l.enc_o, &mut l.ff1, &mut l.ff2].into_iter().chain(l.gates.iter_mut())
+            })
+            .chain(std::iter::once(&mut self.fc))
+    }
+
     /// Fresh state, one row per encoded sample: `enc` `[B, levels, regions, d]`, `enc_mask`
     /// `[B, 1, 1, regions]` (1 = masked).
     pub fn start(&self, enc: &Tensor, enc_mask: &Tensor) -> Result<FastDecoderState> {
@@ -134,12 +160,19 @@ impl FastDecoder {
             bail!("caption decoder: encoder mask {:?}, expected [{n}, 1, 1, {r}]", enc_mask.dims());
         }
         let enc_vals = values(enc)?;
+        // Sample by sample: `gemm` picks its blocking from the row count, so projecting all
+        // samples at once could round a sample's keys differently depending on which other
+        // frames share its batch. Per sample, a frame's caption is the same alone or batched.
+        let per = levels * r;
         let enc_kv = self
             .layers
             .iter()
             .map(|layer| {
-                let mut kv = Vec::new();
-                layer.enc_kv.forward(&enc_vals, n * levels * r, &mut kv);
+                let (mut kv, mut part) = (Vec::with_capacity(n * per * 2 * d), Vec::new());
+                for sample in enc_vals.chunks_exact(per * d) {
+                    layer.enc_kv.forward(sample, per, &mut part);
+                    kv.extend_from_slice(&part);
+                }
                 kv
             })
             .collect();

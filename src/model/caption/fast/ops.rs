@@ -79,6 +79,17 @@ impl Dense {
         Self::concat(&[linear])
     }
 
+    /// Stream a packed weight in f16 (`on`) or f32 (see `small_gemm`). Returns whether the
+    /// layer now streams f16: `false` where it runs on `gemm` (not packed: no AVX-512).
+    pub fn set_half(&mut self, on: bool) -> Result<bool> {
+        match &mut self.packed {
+            Some(p) if on => p.enable_half().map_err(|e| candle_core::Error::Msg(format!("fast caption: {e}")))?,
+            Some(p) => p.disable_half(),
+            None => return Ok(false),
+        }
+        Ok(on)
+    }
+
     pub fn n(&self) -> usize {
         self.n
     }

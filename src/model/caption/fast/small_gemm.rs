@@ -4,6 +4,12 @@
 //! which doubles that traffic; here it is packed once, at load, into panels of 64 columns
 //! (`[panel][k][64]`, contiguous), and an AVX-512 kernel keeps up to 6 rows × 64 outputs in
 //! registers while it reads each panel once, front to back.
+//!
+//! Reduced precision (`--precision bf16`, issue #8) keeps a second copy of the panels in IEEE
+//! half precision (f16): half the bytes to stream, widened to f32 in registers
+//! (`VCVTPH2PS`), products and sums still f32. f16 rather than bf16 because only the weight is
+//! rounded here, and f16 keeps 3 more mantissa bits (relative error ≤ 2⁻¹¹) at the same cost;
+//! weights of a trained decoder are far inside its range (checked when the copy is made).
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
@@ -20,9 +26,14 @@ pub const PARALLEL_MIN_PANELS: usize = 4;
 #[derive(Debug, Clone)]
 pub struct PackedWeight {
     data: Vec<f32>,
+    /// The same panels as f16 bits, once [`Self::enable_half`] ran; used instead of `data`.
+    half: Option<Vec<u16>>,
     k: usize,
     n: usize,
 }
+
+/// Largest finite f16 value: a weight beyond it cannot be stored in half precision.
+const F16_MAX: f32 = 65504.0;
 
 impl PackedWeight {
     /// From `Wᵀ` `[k, n]` row-major.
@@ -37,7 +48,26 @@ impl PackedWeight {
                 dst.copy_from_slice(&wt[row * n + p * PANEL..row * n + p * PANEL + cols]);
             }
         }
-        Self { data, k, n }
+        Self { data, half: None, k, n }
+    }
+
+    /// Stream the weight as f16 from now on (see the module docs). Fails, changing nothing,
+    /// if a weight is outside f16's range.
+    pub fn enable_half(&mut self) -> Result<(), String> {
+        if let Some(v) = self.data.iter().find(|v| !(v.abs() <= F16_MAX)) {
+            return Err(format!("a weight ({v}) is outside half precision's range (±{F16_MAX})"));
+        }
+        self.half = Some(self.data.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect());
+        Ok(())
+    }
+
+    /// Back to the f32 panels (kept all along, so this is exact).
+    pub fn disable_half(&mut self) {
+        self.half = None;
+    }
+
+    pub fn is_half(&self) -> bool {
+        self.half.is_some()
     }
 
     /// Whether this CPU runs the packed kernel (else the caller uses a general GEMM).
@@ -69,40 +99,64 @@ impl PackedWeight {
     }
 
     /// Rows in blocks of ≤ [`MAX_ROWS`] through the given panels.
+    /// Panel by panel, and within a panel all row blocks, so a product of more rows than
+    /// [`MAX_ROWS`] (the cross-attention output's 3 levels × 5 beams) reads each panel from
+    /// memory once and from L1 for the later blocks (a panel is ≤ 64 KB at k = 256).
     unsafe fn panels(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: OutPtr, panels: std::ops::Range<usize>) {
-        let mut r0 = 0;
-        while r0 < m {
-            let rows = (m - r0).min(MAX_ROWS);
-            let xs = &x[r0 * self.k..(r0 + rows) * self.k];
-            let o = out.0.add(r0 * self.n);
-            #[cfg(target_arch = "x86_64")]
-            match rows {
-                6 => self.rows_avx512::<6>(xs, bias, o, panels.clone()),
-                5 => self.rows_avx512::<5>(xs, bias, o, panels.clone()),
-                4 => self.rows_avx512::<4>(xs, bias, o, panels.clone()),
-                3 => self.rows_avx512::<3>(xs, bias, o, panels.clone()),
-                2 => self.rows_avx512::<2>(xs, bias, o, panels.clone()),
-                _ => self.rows_avx512::<1>(xs, bias, o, panels.clone()),
+        for p in panels {
+            let mut r0 = 0;
+            while r0 < m {
+                let rows = (m - r0).min(MAX_ROWS);
+                let xs = &x[r0 * self.k..(r0 + rows) * self.k];
+                let o = out.0.add(r0 * self.n);
+                #[cfg(target_arch = "x86_64")]
+                if self.half.is_some() {
+                    self.rows_dispatch::<true>(rows, xs, bias, o, p..p + 1);
+                } else {
+                    self.rows_dispatch::<false>(rows, xs, bias, o, p..p + 1);
+                }
+                r0 += rows;
             }
-            r0 += rows;
         }
     }
 
-    /// `R` rows (`x` `[R, k]`, `out` their `[R, n]` output rows) through `panels`.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn rows_dispatch<const HALF: bool>(&self, rows: usize, xs: &[f32], bias: Option<&[f32]>, o: *mut f32, panels: std::ops::Range<usize>) {
+        match rows {
+            6 => self.rows_avx512::<6, HALF>(xs, bias, o, panels),
+            5 => self.rows_avx512::<5, HALF>(xs, bias, o, panels),
+            4 => self.rows_avx512::<4, HALF>(xs, bias, o, panels),
+            3 => self.rows_avx512::<3, HALF>(xs, bias, o, panels),
+            2 => self.rows_avx512::<2, HALF>(xs, bias, o, panels),
+            _ => self.rows_avx512::<1, HALF>(xs, bias, o, panels),
+        }
+    }
+
+    /// `R` rows (`x` `[R, k]`, `out` their `[R, n]` output rows) through `panels`, reading
+    /// the f16 panels when `HALF` (the caller checked `self.half` is there).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn rows_avx512<const R: usize>(&self, x: &[f32], bias: Option<&[f32]>, out: *mut f32, panels: std::ops::Range<usize>) {
+    unsafe fn rows_avx512<const R: usize, const HALF: bool>(&self, x: &[f32], bias: Option<&[f32]>, out: *mut f32, panels: std::ops::Range<usize>) {
         let (k, n) = (self.k, self.n);
         let mut tile = [0f32; MAX_ROWS * PANEL];
+        let half = self.half.as_deref().unwrap_or(&[]);
         for p in panels {
             let w = self.data.as_ptr().add(p * k * PANEL);
+            let wh = half.as_ptr().wrapping_add(p * k * PANEL);
             let mut acc = [[_mm512_setzero_ps(); 4]; R];
             for kk in 0..k {
-                let wk = w.add(kk * PANEL);
-                let w0 = _mm512_loadu_ps(wk);
-                let w1 = _mm512_loadu_ps(wk.add(16));
-                let w2 = _mm512_loadu_ps(wk.add(32));
-                let w3 = _mm512_loadu_ps(wk.add(48));
+                let (w0, w1, w2, w3) = if HALF {
+                    let wk = wh.add(kk * PANEL) as *const __m256i;
+                    (
+                        _mm512_cvtph_ps(_mm256_loadu_si256(wk)),
+                        _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(1))),
+                        _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(2))),
+                        _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(3))),
+                    )
+                } else {
+                    let wk = w.add(kk * PANEL);
+                    (_mm512_loadu_ps(wk), _mm512_loadu_ps(wk.add(16)), _mm512_loadu_ps(wk.add(32)), _mm512_loadu_ps(wk.add(48)))
+                };
                 for (r, a) in acc.iter_mut().enumerate() {
                     let xb = _mm512_set1_ps(*x.get_unchecked(r * k + kk));
                     a[0] = _mm512_fmadd_ps(xb, w0, a[0]);
@@ -174,5 +228,48 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The f16 panels give exactly the product with the weight rounded to f16 (up to f32
+    /// summation order), differ from the f32 product by that rounding, and switch back exactly.
+    #[test]
+    fn half_panels_equal_the_product_of_f16_rounded_weights() {
+        if !PackedWeight::available() {
+            eprintln!("no AVX-512 on this CPU: the packed kernel is not used here");
+            return;
+        }
+        let mut state = 11u32;
+        let mut next = move || {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        for (m, k, n) in [(5, 256, 768), (3, 40, 41), (6, 512, 256)] {
+            let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
+            let wt: Vec<f32> = (0..k * n).map(|_| next()).collect();
+            let mut packed = PackedWeight::new(&wt, k, n);
+            let mut exact = vec![0f32; m * n];
+            packed.forward(&x, m, None, &mut exact);
+            packed.enable_half().unwrap();
+            assert!(packed.is_half());
+            let mut out = vec![f32::NAN; m * n];
+            packed.forward(&x, m, None, &mut out);
+            let mut max_rounding = 0f64;
+            for r in 0..m {
+                for c in 0..n {
+                    let want: f64 = (0..k).map(|i| x[r * k + i] as f64 * half::f16::from_f32(wt[i * n + c]).to_f64()).sum();
+                    let got = out[r * n + c] as f64;
+                    assert!((got - want).abs() < 1e-4 * (1.0 + want.abs()), "m {m} k {k} n {n} [{r}, {c}]: {got} vs {want}");
+                    max_rounding = max_rounding.max((got - exact[r * n + c] as f64).abs());
+                }
+            }
+            // The rounding is there (the f16 panels are really used) and small.
+            assert!(max_rounding > 0.0 && max_rounding < 1e-2, "m {m} k {k} n {n}: f16 vs f32 differ by {max_rounding}");
+            packed.disable_half();
+            let mut back = vec![f32::NAN; m * n];
+            packed.forward(&x, m, None, &mut back);
+            assert_eq!(back, exact);
+        }
+        let mut huge = PackedWeight::new(&[1.0, 1e6], 1, 2);
+        assert!(huge.enable_half().is_err() && !huge.is_half());
     }
 }
