@@ -3,10 +3,12 @@
 //! region features of 3 boxes, one frame at a time (as `MtlModel::infer` runs them).
 //!
 //! ```text
-//! RAYON_NUM_THREADS=2 cargo run --release --example caption_speed -- [weights_dir] [rounds] [fast|candle|both|half]
+//! RAYON_NUM_THREADS=2 cargo run --release --example caption_speed -- [weights_dir] [rounds] [fast|candle|both|half] [frames]
 //! ```
 //! Prints the median and p95 ms of each stage per backend and the speed-up. `half`: the fast
 //! path with f32 and with f16 decoder weights (the reduced precision of `--precision bf16`).
+//! `frames` (default 1): captions searched together, as a server batch does; times are per
+//! search (divide by `frames` for per-frame cost).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -31,6 +33,7 @@ fn main() -> anyhow::Result<()> {
     let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, &Device::Cpu)? };
     let model = CaptionModel::new(&cfg.caption, cfg.feature_dim(), cfg.vocab.len(), vb.pp("caption"))?;
     let which = args.get(3).map(String::as_str).unwrap_or("both");
+    let frames: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(1);
     let backends = match which {
         "fast" => vec![(CaptionBackend::Fast, false)],
         "candle" => vec![(CaptionBackend::Candle, false)],
@@ -55,11 +58,11 @@ fn main() -> anyhow::Result<()> {
     let c = &cfg.caption;
     let mut times = vec![(Vec::new(), Vec::new()); models.len()];
     for round in 0..rounds + 2 {
-        let feats: Vec<f32> = (0..r * d_in).map(|i| if i / d_in < n { 2.0 * next() } else { 0.0 }).collect();
-        let feats = Tensor::from_vec(feats, (1, r, d_in), &Device::Cpu)?;
+        let feats: Vec<f32> = (0..frames * r * d_in).map(|i| if (i / d_in) % r < n { 2.0 * next() } else { 0.0 }).collect();
+        let feats = Tensor::from_vec(feats, (frames, r, d_in), &Device::Cpu)?;
         for (i, (_, m)) in models.iter().enumerate() {
             let t = Instant::now();
-            let (enc, mask) = m.encode(&feats, &[n], false)?;
+            let (enc, mask) = m.encode(&feats, &vec![n; frames], false)?;
             let t_enc = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             m.beam_search(&enc, &mask, c.beam_size, c.max_steps, cfg.bos_idx(), cfg.eos_idx())?;
@@ -70,7 +73,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
-    println!("threads {} | {} rounds, interleaved", rayon::current_num_threads(), rounds);
+    println!("threads {} | {} rounds, interleaved | {frames} frame(s) per search", rayon::current_num_threads(), rounds);
     println!("{:<8} {:>12} {:>12} {:>12} {:>12}", "backend", "enc p50", "enc p95", "beam p50", "beam p95");
     let mut p50 = Vec::new();
     for ((name, _), (enc, beam)) in models.iter().zip(times.iter_mut()) {

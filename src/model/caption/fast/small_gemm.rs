@@ -18,9 +18,6 @@ use std::arch::x86_64::*;
 pub const PANEL: usize = 64;
 /// Rows kept in registers at once (6 × 4 accumulators + 4 weight registers ≤ 32).
 const MAX_ROWS: usize = 6;
-/// Products with at least this many panels are split over two threads (a beam step's
-/// 256-wide layers have 4; the vocabulary projection has 1).
-pub const PARALLEL_MIN_PANELS: usize = 4;
 
 /// A `[k, n]` weight packed in column panels, the last one zero-padded.
 #[derive(Debug, Clone)]
@@ -76,9 +73,10 @@ impl PackedWeight {
     }
 
     /// `out[m, n] = x[m, k] W + bias` (bias `[n]` or none). Only call when [`Self::available`].
-    /// With several rayon threads and at least [`PARALLEL_MIN_PANELS`] panels, two threads
-    /// take half the panels each (each streams half the weight). Call it from inside the pool
-    /// (see `FastCaption::beam_search`): a join from outside costs a thread hand-off each time.
+    /// On the calling thread only: splitting the panels over two threads (a `rayon::join` per
+    /// product, ~30 per beam step) was measured slower than one thread, 18.9 vs 17.2 ms per
+    /// search for one frame and 53 vs 37 ms for three (docs/PERFORMANCE.md, log entry 13), and
+    /// one thread leaves the other core to the rest of the pipeline.
     pub fn forward(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32]) {
         assert!(Self::available(), "packed kernel needs AVX-512");
         assert_eq!(x.len(), m * self.k);
@@ -87,28 +85,20 @@ impl PackedWeight {
             assert_eq!(b.len(), self.n);
         }
         let panels = self.n.div_ceil(PANEL);
-        let dst = OutPtr(out.as_mut_ptr());
-        // SAFETY (both arms): AVX-512 is available and the sizes are as the kernel expects
-        // (asserted above); the two halves write disjoint column ranges of `out`.
-        if panels >= PARALLEL_MIN_PANELS && rayon::current_num_threads() > 1 {
-            let half = panels / 2;
-            rayon::join(|| unsafe { self.panels(x, m, bias, dst, 0..half) }, || unsafe { self.panels(x, m, bias, dst, half..panels) });
-        } else {
-            unsafe { self.panels(x, m, bias, dst, 0..panels) }
-        }
+        // SAFETY: AVX-512 is available and the sizes are as the kernel expects (asserted above).
+        unsafe { self.panels(x, m, bias, out.as_mut_ptr(), 0..panels) }
     }
 
-    /// Rows in blocks of ≤ [`MAX_ROWS`] through the given panels.
     /// Panel by panel, and within a panel all row blocks, so a product of more rows than
     /// [`MAX_ROWS`] (the cross-attention output's 3 levels × 5 beams) reads each panel from
     /// memory once and from L1 for the later blocks (a panel is ≤ 64 KB at k = 256).
-    unsafe fn panels(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: OutPtr, panels: std::ops::Range<usize>) {
+    unsafe fn panels(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: *mut f32, panels: std::ops::Range<usize>) {
         for p in panels {
             let mut r0 = 0;
             while r0 < m {
                 let rows = (m - r0).min(MAX_ROWS);
                 let xs = &x[r0 * self.k..(r0 + rows) * self.k];
-                let o = out.0.add(r0 * self.n);
+                let o = out.add(r0 * self.n);
                 #[cfg(target_arch = "x86_64")]
                 if self.half.is_some() {
                     self.rows_dispatch::<true>(rows, xs, bias, o, p..p + 1);
@@ -187,12 +177,6 @@ impl PackedWeight {
     }
 }
 
-/// The output pointer shared by the two halves of a split product (disjoint columns).
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: the halves write disjoint elements; `forward` outlives both (rayon::join).
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
 
 #[cfg(test)]
 mod tests {
