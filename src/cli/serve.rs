@@ -20,8 +20,9 @@ pub struct Args {
     /// Native weights folder (default: ./weights, else the crate's weights/).
     #[arg(long, env = "SURGSCENE_WEIGHTS")]
     pub weights: Option<PathBuf>,
-    /// Arithmetic of the extractor's convolutions. `bf16`: the CPU's AMX units (bf16
-    /// products, f32 sums; its measured effect on answers is in docs/PERFORMANCE.md), f32
+    /// The model's arithmetic. `bf16`: the extractor's convolutions on the CPU's AMX units
+    /// (bf16 products, f32 sums) and the caption decoder's weights streamed as f16 (f32
+    /// products); its measured effect on answers is in docs/PERFORMANCE.md. Falls back to f32
     /// with a warning where AMX is missing. `auto`: bf16 where AMX is present, else f32.
     /// `f32`: the reference arithmetic. `GET /v1/model` says which one runs.
     #[arg(long, env = "SURGSCENE_PRECISION", value_enum, default_value = "auto")]
@@ -158,7 +159,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let server = Server::bind(model, cfg).await?;
         let addr = server.local_addr();
         println!("surgscene serving on http://{addr}");
-        println!("extractor precision: {}", precision.as_deref().unwrap_or("f32"));
+        println!("precision: {}", match precision.as_deref() {
+            Some("bf16") => "bf16 (extractor convolutions bf16 on AMX, caption decoder weights f16)",
+            Some(other) => other,
+            None => "f32",
+        });
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let demo = args.demo.then(|| {
             println!("demo source: session {0}; dashboard at http://{1}/?session={0}", demo::DEMO_SESSION, loopback(addr));
