@@ -54,6 +54,42 @@ impl SendPtr {
     }
 }
 
+/// `out[rows, cout] (+)= x[rows, k] · w[k, cout]` on one thread, all row-major, where row `r`
+/// of `x` starts at `x + r·x_stride` (the implicit conv's overlapping views) and `out` is
+/// contiguous. Handed to `gemm` transposed, `outᵀ = wᵀ·xᵀ`: as its left operand the NHWC
+/// activations (row stride Cin) would be packed into column-major micro-panels one float at a
+/// time; as the right operand with unit row stride they are read in place, and the left one is
+/// the weight, already column-major as `wᵀ` (packed with vector copies). ≈ 5 % faster on the
+/// 640×512 trunk, neutral on 224² crops (docs/PERFORMANCE.md, log entry 15).
+///
+/// # Safety
+/// `x` must be readable for `(rows − 1)·x_stride + k` floats, `w` for `k·cout`, `out` writable
+/// for `rows·cout`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_nhwc(rows: usize, cout: usize, k: usize, out: *mut f32, accumulate: bool, x: *const f32, x_stride: usize, w: *const f32) {
+    gemm::gemm(
+        cout,
+        rows,
+        k,
+        out,
+        cout as isize,
+        1,
+        accumulate,
+        w,
+        cout as isize,
+        1,
+        x,
+        x_stride as isize,
+        1,
+        1.0,
+        1.0,
+        false,
+        false,
+        false,
+        gemm::Parallelism::None,
+    );
+}
+
 impl ConvWeights {
     /// From candle's `[Cout, Cin, k, k]` weight and an optional `[Cout]` bias.
     pub fn from_oihw(weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize) -> Result<Self> {
@@ -154,28 +190,9 @@ impl ConvWeights {
                 // SAFETY: rows m0..m0+rows read input positions up to
                 // m_total - 1 + 2·wp + 2 = batch·hp·wp - 1 (in bounds); the weight rows
                 // dy·3·cin.. are in `w`; `dst` is this task's own slice.
+                // Transposed (outᵀ = Wᵀ·Xᵀ, see `gemm_nhwc`).
                 unsafe {
-                    gemm::gemm(
-                        rows,
-                        cout,
-                        3 * cin,
-                        dst.as_mut_ptr(),
-                        1,
-                        cout as isize,
-                        dy > 0,
-                        (xin as *const f32).add((m0 + dy * wp) * cin),
-                        1,
-                        cin as isize,
-                        (w as *const f32).add(dy * 3 * cin * cout),
-                        1,
-                        cout as isize,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    );
+                    gemm_nhwc(rows, cout, 3 * cin, dst.as_mut_ptr(), dy > 0, (xin as *const f32).add((m0 + dy * wp) * cin), cin, (w as *const f32).add(dy * 3 * cin * cout));
                 }
             }
             apply_in_place(dst, cout, bias, res.map(|r| &r[m0 * cout..(m0 + rows) * cout]), ep.relu);
@@ -211,27 +228,7 @@ impl ConvWeights {
                 }
                 // SAFETY: `cols` is rows × kk, `acc` rows × cout, `w` kk × cout, all row-major.
                 unsafe {
-                    gemm::gemm(
-                        rows,
-                        cout,
-                        kk,
-                        acc.as_mut_ptr(),
-                        1,
-                        cout as isize,
-                        false,
-                        cols.as_ptr(),
-                        1,
-                        kk as isize,
-                        self.w.as_ptr(),
-                        1,
-                        cout as isize,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    );
+                    gemm_nhwc(rows, cout, kk, acc.as_mut_ptr(), false, cols.as_ptr(), kk, self.w.as_ptr());
                 }
                 // Output rows are contiguous runs of pixels in the padded output: write run by run.
                 let mut r = 0;
