@@ -172,8 +172,9 @@ fn build_model(o: &ModelBenchOptions) -> anyhow::Result<(MtlModel, String, u64)>
         (None, Some(variant)) => {
             let vocab = crate::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
             let config = ModelConfig::paper(variant, vocab);
-            let (mut model, varmap) = crate::model::init::init_model(config, o.seed, None, &device)?;
-            model.extractor.fold_batchnorm()?;
+            let (_, varmap) = crate::model::init::init_model(config.clone(), o.seed, None, &device)?;
+            // The inference paths a loaded model runs (fast caption head included).
+            let model = MtlModel::frozen(config, &varmap, &device, String::from("untrained"))?;
             let params: usize = varmap.all_vars().iter().map(|v| v.as_tensor().elem_count()).sum();
             (model, format!("random init (paper widths, seed {})", o.seed), params as u64 * 4)
         }

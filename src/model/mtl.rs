@@ -95,11 +95,25 @@ impl MtlModel {
         // SAFETY: the weights file is mapped read-only; we do not modify it while mapped.
         let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[&weights], DType::F32, device) }
             .map_err(|e| anyhow::anyhow!("{}: {e}", weights.display()))?;
-        let mut model = Self::from_varbuilder(config, vb, device, hash)
+        let model = Self::from_varbuilder(config, vb, device, hash)
             .map_err(|e| anyhow::anyhow!("{}: {e}", weights.display()))?;
-        model.extractor.fold_batchnorm()?;
-        model.caption.set_backend(crate::model::caption::fast::CaptionBackend::from_env()?)?;
-        Ok(model)
+        Ok(model.for_inference()?)
+    }
+
+    /// An inference copy of a trainable model's current values (e.g. a fresh `init_model`),
+    /// built as `load` builds one from a file: plain tensors, BatchNorm folded, the fast caption
+    /// head (which refuses trainable variables). The benches use it for random-init models.
+    pub fn frozen(config: ModelConfig, varmap: &candle_nn::VarMap, device: &Device, weights_hash: String) -> candle_core::Result<Self> {
+        let tensors = varmap.data().lock().expect("varmap lock").iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+        Self::from_varbuilder(config, vb, device, weights_hash)?.for_inference()
+    }
+
+    /// BatchNorm folded and the caption backend `SURGSCENE_CAPTION` picks (the fast one by default).
+    fn for_inference(mut self) -> candle_core::Result<Self> {
+        self.extractor.fold_batchnorm()?;
+        self.caption.set_backend(crate::model::caption::fast::CaptionBackend::from_env()?)?;
+        Ok(self)
     }
 
     pub fn name(&self) -> &str {
