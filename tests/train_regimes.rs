@@ -72,11 +72,15 @@ fn every_stage_trains_and_its_checkpoints_load() {
     a.extend(["--replay", "4", "--batch", "4", "--out", "graph"]);
     a.extend(common);
     surgscene(&a, d);
-    for s in ["graph-d1", "graph-d2"] {
-        assert_loss_goes_down(&d.join("graph"), s);
+    assert_loss_goes_down(&d.join("graph"), "graph-d1");
+    // D2 redraws its replayed source frames every epoch and D2F draws fresh frames of both
+    // domains: logged, not monotone (D2's 3-epoch loss was seen to rise once in ~7 runs,
+    // 0.450 → 0.513 → 0.495, with 4 replayed frames beside 12 target frames).
+    for (stage, epochs) in [("graph-d2", 3), ("graph-d2f", 3)] {
+        let l: Vec<f64> = losses(&d.join("graph")).into_iter().filter(|r| r.0 == stage).map(|r| r.2).collect();
+        assert_eq!(l.len(), epochs, "{stage}: epochs logged");
+        assert!(l.iter().all(|v| v.is_finite() && *v > 0.0), "{stage}: losses {l:?}");
     }
-    // D2F draws fresh frames of both domains every epoch: logged, not monotone.
-    assert_eq!(losses(&d.join("graph")).iter().filter(|r| r.0 == "graph-d2f").count(), 3);
 
     // MTL regimes: ta (assembly only), ta-ft, vanilla, kd (teacher = the assembled STL model), kd-ft.
     let mut a = vec!["train", "mtl", "--regime", "ta", "--extractor", "ext/model", "--caption", "cap/model", "--graph", "graph/model"];

@@ -182,6 +182,15 @@ impl PackedWeight {
 mod tests {
     use super::*;
 
+    /// Deterministic values in [-0.5, 0.5) (an LCG: no dependency for a unit test).
+    fn uniform(seed: u32) -> impl FnMut() -> f32 {
+        let mut state = seed;
+        move || {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        }
+    }
+
     /// Against a plain triple loop, for row counts across the 6-row blocking and column counts
     /// that leave a partial panel (the vocabulary's 41).
     #[test]
@@ -190,11 +199,7 @@ mod tests {
             eprintln!("no AVX-512 on this CPU: the packed kernel is not used here");
             return;
         }
-        let mut state = 7u32;
-        let mut next = move || {
-            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        };
+        let mut next = uniform(7);
         for (m, k, n) in [(1, 8, 41), (5, 256, 768), (7, 33, 64), (13, 64, 130), (6, 512, 256)] {
             let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
             let wt: Vec<f32> = (0..k * n).map(|_| next()).collect();
@@ -222,11 +227,7 @@ mod tests {
             eprintln!("no AVX-512 on this CPU: the packed kernel is not used here");
             return;
         }
-        let mut state = 11u32;
-        let mut next = move || {
-            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        };
+        let mut next = uniform(11);
         for (m, k, n) in [(5, 256, 768), (3, 40, 41), (6, 512, 256)] {
             let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
             let wt: Vec<f32> = (0..k * n).map(|_| next()).collect();
