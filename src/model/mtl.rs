@@ -126,12 +126,12 @@ impl MtlModel {
     /// error the whole model is left in f32 and the error says why. (On the candle caption
     /// path, `SURGSCENE_CAPTION=candle`, the decoder stays f32.)
     pub fn set_precision(&mut self, p: Precision) -> candle_core::Result<()> {
-        self.extractor.set_precision(p)?;
-        if let Err(e) = self.caption.set_half_decoder_weights(p == Precision::Bf16) {
+        let result = self.extractor.set_precision(p).and_then(|()| self.caption.set_half_decoder_weights(p == Precision::Bf16).map(|_| ()));
+        if result.is_err() {
             let _ = self.extractor.set_precision(Precision::F32);
-            return Err(e);
+            let _ = self.caption.set_half_decoder_weights(false);
         }
-        Ok(())
+        result
     }
 
     /// The precision set by [`Self::set_precision`] (`F32` unless it succeeded with `Bf16`).
@@ -169,7 +169,8 @@ impl MtlModel {
     /// searches of all frames run as one, so each step's decoder weights are read once for
     /// the whole batch instead of once per frame (the search is bound by that traffic). A
     /// frame's answer does not depend on its batch: the search treats samples independently
-    /// and its products are row by row (checked in `tests/model_consistency.rs`). Each frame's
+    /// and the fast head's products are row by row (checked in `tests/model_consistency.rs`;
+    /// the candle head, `SURGSCENE_CAPTION=candle`, agrees to rounding). Each frame's
     /// `beam_search` timing is the shared search's.
     pub fn forward_batch(&self, frames: &[FrameRef<'_>]) -> Vec<Result<FrameOutput, ModelError>> {
         let encoded: Vec<Result<EncodedFrame, ModelError>> = frames.iter().map(|f| self.encode_frame(f)).collect();

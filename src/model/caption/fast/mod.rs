@@ -61,10 +61,27 @@ impl FastCaption {
     pub fn beam_search(&self, enc: &Tensor, enc_mask: &Tensor, beam_size: usize, max_steps: usize, bos: u32, eos: u32) -> Result<Vec<(Vec<u32>, f32)>> {
         let v = self.decoder.vocab_size();
         beam::check_args(v, beam_size, max_steps)?;
-        let mut stepper = FastStepper { decoder: &self.decoder, state: self.decoder.start(enc, enc_mask)? };
-        beam::search(&mut stepper, v, beam_size, max_steps, bos, eos)
+        let run = || {
+            let mut stepper = FastStepper { decoder: &self.decoder, state: self.decoder.start(enc, enc_mask)? };
+            beam::search(&mut stepper, v, beam_size, max_steps, bos, eos)
+        };
+        in_pool(run)
     }
 }
+
+/// Runs `f` on a rayon worker (when there are several threads and this is not one already),
+/// so the hundreds of small two-way splits of a beam search are cheap work-stealing joins
+/// rather than one hand-off from an outside thread each.
+fn in_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    if rayon::current_num_threads() > 1 && rayon::current_thread_index().is_none() {
+        let mut out = None;
+        rayon::scope(|_| out = Some(f()));
+        out.expect("rayon::scope ran its body")
+    } else {
+        f()
+    }
+}
+
 
 struct FastStepper<'a> {
     decoder: &'a FastDecoder,

@@ -29,6 +29,12 @@ pub struct PackedWeight {
     n: usize,
 }
 
+/// Weights of at least this many values (1 MiB in f32) are split over two threads. Measured
+/// (docs/PERFORMANCE.md, log entry 17): the default model's products (≤ 256 × 768) run faster
+/// on one thread — a `rayon::join` per product costs more than half a 0.2–0.8 MB weight takes
+/// to stream — while the paper widths' (512 × 512 and up) gain 1.4–2× from two.
+pub const PARALLEL_MIN_WEIGHTS: usize = 1 << 18;
+
 /// Largest finite f16 value: a weight beyond it cannot be stored in half precision.
 const F16_MAX: f32 = 65504.0;
 
@@ -73,10 +79,10 @@ impl PackedWeight {
     }
 
     /// `out[m, n] = x[m, k] W + bias` (bias `[n]` or none). Only call when [`Self::available`].
-    /// On the calling thread only: splitting the panels over two threads (a `rayon::join` per
-    /// product, ~30 per beam step) was measured slower than one thread, 18.9 vs 17.2 ms per
-    /// search for one frame and 53 vs 37 ms for three (docs/PERFORMANCE.md, log entry 13), and
-    /// one thread leaves the other core to the rest of the pipeline.
+    /// A weight of at least [`PARALLEL_MIN_WEIGHTS`] values, with several rayon threads, is
+    /// split in two halves of its panels, one per thread (each streams half the weight); a
+    /// smaller one runs on the calling thread. Call it from inside the pool (see
+    /// `FastCaption::beam_search`): a join from outside costs a thread hand-off each time.
     pub fn forward(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32]) {
         assert!(Self::available(), "packed kernel needs AVX-512");
         assert_eq!(x.len(), m * self.k);
@@ -85,20 +91,27 @@ impl PackedWeight {
             assert_eq!(b.len(), self.n);
         }
         let panels = self.n.div_ceil(PANEL);
-        // SAFETY: AVX-512 is available and the sizes are as the kernel expects (asserted above).
-        unsafe { self.panels(x, m, bias, out.as_mut_ptr(), 0..panels) }
+        let dst = OutPtr(out.as_mut_ptr());
+        // SAFETY (both arms): AVX-512 is available and the sizes are as the kernel expects
+        // (asserted above); the two halves write disjoint column ranges of `out`.
+        if self.k * self.n >= PARALLEL_MIN_WEIGHTS && panels >= 2 && rayon::current_num_threads() > 1 {
+            let half = panels / 2;
+            rayon::join(|| unsafe { self.panels(x, m, bias, dst, 0..half) }, || unsafe { self.panels(x, m, bias, dst, half..panels) });
+        } else {
+            unsafe { self.panels(x, m, bias, dst, 0..panels) }
+        }
     }
 
     /// Panel by panel, and within a panel all row blocks, so a product of more rows than
     /// [`MAX_ROWS`] (the cross-attention output's 3 levels × 5 beams) reads each panel from
     /// memory once and from L1 for the later blocks (a panel is ≤ 64 KB at k = 256).
-    unsafe fn panels(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: *mut f32, panels: std::ops::Range<usize>) {
+    unsafe fn panels(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: OutPtr, panels: std::ops::Range<usize>) {
         for p in panels {
             let mut r0 = 0;
             while r0 < m {
                 let rows = (m - r0).min(MAX_ROWS);
                 let xs = &x[r0 * self.k..(r0 + rows) * self.k];
-                let o = out.add(r0 * self.n);
+                let o = out.0.add(r0 * self.n);
                 #[cfg(target_arch = "x86_64")]
                 if self.half.is_some() {
                     self.rows_dispatch::<true>(rows, xs, bias, o, p..p + 1);
@@ -177,6 +190,13 @@ impl PackedWeight {
     }
 }
 
+
+/// The output pointer shared by the two halves of a split product (disjoint columns).
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: the halves write disjoint elements; `forward` outlives both (rayon::join).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
 
 #[cfg(test)]
 mod tests {
