@@ -140,6 +140,12 @@ impl FastDecoder {
         }
     }
 
+    /// Whether some product of a beam step splits over two threads (see `small_gemm`): only
+    /// then is the search worth running on a rayon worker, where those joins are cheap.
+    pub fn splits(&self) -> bool {
+        self.fc.splits() || self.layers.iter().any(|l| [&l.self_qkv, &l.self_o, &l.enc_q, &l.enc_o, &l.ff1, &l.ff2].into_iter().chain(&l.gates).any(Dense::splits))
+    }
+
     fn packed_layers_mut(&mut self) -> impl Iterator<Item = &mut Dense> {
         self.layers
             .iter_mut()

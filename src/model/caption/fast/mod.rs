@@ -65,7 +65,13 @@ impl FastCaption {
             let mut stepper = FastStepper { decoder: &self.decoder, state: self.decoder.start(enc, enc_mask)? };
             beam::search(&mut stepper, v, beam_size, max_steps, bos, eos)
         };
-        in_pool(run)
+        // On a rayon worker only when its products split over the pool's threads: otherwise
+        // the search runs on the caller's thread and leaves the pool's other thread asleep.
+        if self.decoder.splits() {
+            in_pool(run)
+        } else {
+            run()
+        }
     }
 }
 

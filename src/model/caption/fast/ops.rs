@@ -90,6 +90,11 @@ impl Dense {
         Ok(on)
     }
 
+    /// Whether a product splits over two threads (packed, and a large weight: `small_gemm`).
+    pub fn splits(&self) -> bool {
+        self.packed.as_ref().is_some_and(PackedWeight::splits)
+    }
+
     pub fn n(&self) -> usize {
         self.n
     }

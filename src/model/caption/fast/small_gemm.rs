@@ -64,6 +64,11 @@ impl PackedWeight {
         Ok(())
     }
 
+    /// Whether [`Self::forward`] splits this weight over two threads (when the pool has them).
+    pub fn splits(&self) -> bool {
+        self.k * self.n >= PARALLEL_MIN_WEIGHTS && self.n.div_ceil(PANEL) >= 2
+    }
+
     /// Back to the f32 panels (kept all along, so this is exact).
     pub fn disable_half(&mut self) {
         self.half = None;
@@ -94,7 +99,7 @@ impl PackedWeight {
         let dst = OutPtr(out.as_mut_ptr());
         // SAFETY (both arms): AVX-512 is available and the sizes are as the kernel expects
         // (asserted above); the two halves write disjoint column ranges of `out`.
-        if self.k * self.n >= PARALLEL_MIN_WEIGHTS && panels >= 2 && rayon::current_num_threads() > 1 {
+        if self.splits() && rayon::current_num_threads() > 1 {
             let half = panels / 2;
             rayon::join(|| unsafe { self.panels(x, m, bias, dst, 0..half) }, || unsafe { self.panels(x, m, bias, dst, half..panels) });
         } else {
