@@ -61,14 +61,25 @@ impl FastCaption {
     pub fn beam_search(&self, enc: &Tensor, enc_mask: &Tensor, beam_size: usize, max_steps: usize, bos: u32, eos: u32) -> Result<Vec<(Vec<u32>, f32)>> {
         let v = self.decoder.vocab_size();
         beam::check_args(v, beam_size, max_steps)?;
-        let run = || {
+        let search = |enc: &Tensor, enc_mask: &Tensor| {
             let mut stepper = FastStepper { decoder: &self.decoder, state: self.decoder.start(enc, enc_mask)? };
             beam::search(&mut stepper, v, beam_size, max_steps, bos, eos)
         };
-        // On a rayon worker only when its products split over the pool's threads: otherwise
-        // the search runs on the caller's thread and leaves the pool's other thread asleep.
+        let run = || search(enc, enc_mask);
+        // On a rayon worker only when its products split over the pool's threads. Otherwise
+        // several samples (a server batch) are split into two searches, one per thread —
+        // samples never interact, so each keeps its answer — and one sample runs on the
+        // caller's thread.
+        let samples = enc.dim(0)?;
         if self.decoder.splits() {
             in_pool(run)
+        } else if samples >= 2 && rayon::current_num_threads() > 1 {
+            let half = samples / 2;
+            let part = |from: usize, len: usize| search(&enc.narrow(0, from, len)?, &enc_mask.narrow(0, from, len)?);
+            let (a, b) = rayon::join(|| part(0, half), || part(half, samples - half));
+            let mut all = a?;
+            all.extend(b?);
+            Ok(all)
         } else {
             run()
         }
