@@ -152,8 +152,9 @@ pub struct ModelBenchReport {
 }
 
 /// The one place reduced precision plugs in: convert the model for `dtype` or say clearly why
-/// it cannot run. Today every kernel is f32 (candle's CPU matmul has no bf16, and its f16
-/// element-wise ops are scalar, see PERF_BASELINE.md), so f16/bf16 are refused.
+/// it cannot run. bf16 is the model's reduced precision (`MtlModel::set_precision`); f16 is
+/// refused: there is no model-wide f16 mode (candle's CPU f16 element-wise ops are scalar, see
+/// PERF_BASELINE.md; f16 appears only as the caption decoder's weight storage inside bf16).
 pub fn apply_dtype(model: &mut MtlModel, dtype: BenchDtype) -> anyhow::Result<()> {
     match dtype {
         BenchDtype::F32 => Ok(()),
@@ -161,7 +162,7 @@ pub fn apply_dtype(model: &mut MtlModel, dtype: BenchDtype) -> anyhow::Result<()
         // decoder weights in the beam search (`MtlModel::set_precision`). An error (not a
         // silent f32 run) where AMX is missing.
         BenchDtype::Bf16 => model.set_precision(Precision::Bf16).map_err(|e| anyhow::anyhow!("--dtype bf16: {e}")),
-        BenchDtype::F16 => anyhow::bail!("--dtype f16: no f16 kernels (this CPU's fast reduced-precision path is AMX bf16); use --dtype bf16 or f32"),
+        BenchDtype::F16 => anyhow::bail!("--dtype f16: no model-wide f16 mode (the reduced precision is --dtype bf16: AMX bf16 convolutions with f16 caption-decoder weights); use --dtype bf16 or f32"),
     }
 }
 
