@@ -172,11 +172,15 @@ fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
         frames_per_sequence: a.frames_per_sequence,
         seed: a.seed,
     };
-    let report = crate::bench::precision::run(&opts)?;
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
+    print_report(&crate::bench::precision::run(&opts)?, a.json, crate::bench::precision::render_text)
+}
+
+/// A bench's report as one JSON object (`--json`) or its text table.
+fn print_report<R: serde::Serialize>(report: &R, json: bool, render_text: fn(&R) -> String) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(report)?);
     } else {
-        print!("{}", crate::bench::precision::render_text(&report));
+        print!("{}", render_text(report));
     }
     Ok(())
 }
@@ -213,13 +217,7 @@ fn model(a: ModelArgs) -> anyhow::Result<()> {
         keep_samples: a.samples,
         seed: a.seed,
     };
-    let report = crate::bench::model::run(&opts)?;
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        print!("{}", crate::bench::model::render_text(&report));
-    }
-    Ok(())
+    print_report(&crate::bench::model::run(&opts)?, a.json, crate::bench::model::render_text)
 }
 
 fn server(a: ServerArgs) -> anyhow::Result<()> {
@@ -245,11 +243,5 @@ fn server(a: ServerArgs) -> anyhow::Result<()> {
         },
         dtype: a.dtype,
     };
-    let report = crate::bench::server::run(&opts)?;
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        print!("{}", crate::bench::server::render_text(&report));
-    }
-    Ok(())
+    print_report(&crate::bench::server::run(&opts)?, a.json, crate::bench::server::render_text)
 }

@@ -37,17 +37,10 @@ impl ConvBackend {
     /// The environment variable that picks the backend at load time.
     pub const ENV: &'static str = "SURGSCENE_CONV";
 
-    /// `SURGSCENE_CONV=candle` picks candle's conv2d; unset or `fast` our kernels. Any other
-    /// value is an error so a typo does not silently measure the wrong path.
+    /// `SURGSCENE_CONV=candle` picks candle's conv2d; unset or `fast` our kernels; anything
+    /// else is an error (`model::env_picks_fast`).
     pub fn from_env() -> Result<Self> {
-        match std::env::var(Self::ENV) {
-            Err(_) => Ok(ConvBackend::Fast),
-            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
-                "" | "fast" => Ok(ConvBackend::Fast),
-                "candle" => Ok(ConvBackend::Candle),
-                other => candle_core::bail!("{}={other:?}: expected \"fast\" or \"candle\"", Self::ENV),
-            },
-        }
+        Ok(if crate::model::env_picks_fast(Self::ENV)? { ConvBackend::Fast } else { ConvBackend::Candle })
     }
 }
 

@@ -63,6 +63,8 @@ pub struct FastDecoder {
     heads: usize,
     levels: usize,
     max_len: usize,
+    /// Some product of a beam step splits over two threads (`small_gemm`); fixed by the shapes.
+    splits: bool,
 }
 
 /// Running state of incremental decoding (the fast counterpart of `DecoderState`).
@@ -106,7 +108,7 @@ impl FastDecoder {
             Some(l) => l.self_att.attention.heads,
             None => bail!("caption decoder: no layers"),
         };
-        Ok(Self {
+        let mut d = Self {
             word_emb: values(&dec.word_emb)?,
             pos_emb: values(&dec.pos_emb)?,
             layers: dec.layers.iter().map(FastDecoderLayer::new).collect::<Result<_>>()?,
@@ -116,7 +118,11 @@ impl FastDecoder {
             heads,
             levels: dec.levels,
             max_len: dec.max_len,
-        })
+            splits: false,
+        };
+        let splits = d.packed_layers_mut().any(|l| l.splits());
+        d.splits = splits;
+        Ok(d)
     }
 
     pub fn vocab_size(&self) -> usize {
@@ -143,9 +149,10 @@ impl FastDecoder {
     /// Whether some product of a beam step splits over two threads (see `small_gemm`): only
     /// then is the search worth running on a rayon worker, where those joins are cheap.
     pub fn splits(&self) -> bool {
-        self.fc.splits() || self.layers.iter().any(|l| [&l.self_qkv, &l.self_o, &l.enc_q, &l.enc_o, &l.ff1, &l.ff2].into_iter().chain(&l.gates).any(Dense::splits))
+        self.splits
     }
 
+    /// Every product of a beam step: the packed layers and the vocabulary projection.
     fn packed_layers_mut(&mut self) -> impl Iterator<Item = &mut Dense> {
         self.layers
             .iter_mut()

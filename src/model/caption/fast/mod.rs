@@ -31,17 +31,10 @@ impl CaptionBackend {
     /// The environment variable that picks the backend at load time.
     pub const ENV: &'static str = "SURGSCENE_CAPTION";
 
-    /// `SURGSCENE_CAPTION=candle` picks the candle modules; unset or `fast` this module. Any
-    /// other value is an error so a typo does not silently measure the wrong path.
+    /// `SURGSCENE_CAPTION=candle` picks the candle modules; unset or `fast` this module;
+    /// anything else is an error (`model::env_picks_fast`).
     pub fn from_env() -> Result<Self> {
-        match std::env::var(Self::ENV) {
-            Err(_) => Ok(CaptionBackend::Fast),
-            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
-                "" | "fast" => Ok(CaptionBackend::Fast),
-                "candle" => Ok(CaptionBackend::Candle),
-                other => candle_core::bail!("{}={other:?}: expected \"fast\" or \"candle\"", Self::ENV),
-            },
-        }
+        Ok(if crate::model::env_picks_fast(Self::ENV)? { CaptionBackend::Fast } else { CaptionBackend::Candle })
     }
 }
 
@@ -61,28 +54,26 @@ impl FastCaption {
     pub fn beam_search(&self, enc: &Tensor, enc_mask: &Tensor, beam_size: usize, max_steps: usize, bos: u32, eos: u32) -> Result<Vec<(Vec<u32>, f32)>> {
         let v = self.decoder.vocab_size();
         beam::check_args(v, beam_size, max_steps)?;
-        let search = |enc: &Tensor, enc_mask: &Tensor| {
-            let mut stepper = FastStepper { decoder: &self.decoder, state: self.decoder.start(enc, enc_mask)? };
-            beam::search(&mut stepper, v, beam_size, max_steps, bos, eos)
+        let search = |from: usize, len: usize| {
+            let state = self.decoder.start(&enc.narrow(0, from, len)?, &enc_mask.narrow(0, from, len)?)?;
+            beam::search(&mut FastStepper { decoder: &self.decoder, state }, v, beam_size, max_steps, bos, eos)
         };
-        let run = || search(enc, enc_mask);
-        // On a rayon worker only when its products split over the pool's threads. Otherwise
-        // several samples (a server batch) are split into two searches, one per thread —
+        let samples = enc.dim(0)?;
+        // When the products split over the pool's threads, the search runs on a rayon worker.
+        // Otherwise several samples (a server batch) make two searches, one per thread —
         // samples never interact, so each keeps its answer — and one sample runs on the
         // caller's thread.
-        let samples = enc.dim(0)?;
         if self.decoder.splits() {
-            in_pool(run)
-        } else if samples >= 2 && rayon::current_num_threads() > 1 {
-            let half = samples / 2;
-            let part = |from: usize, len: usize| search(&enc.narrow(0, from, len)?, &enc_mask.narrow(0, from, len)?);
-            let (a, b) = rayon::join(|| part(0, half), || part(half, samples - half));
-            let mut all = a?;
-            all.extend(b?);
-            Ok(all)
-        } else {
-            run()
+            return in_pool(|| search(0, samples));
         }
+        if samples < 2 || rayon::current_num_threads() < 2 {
+            return search(0, samples);
+        }
+        let half = samples / 2;
+        let (a, b) = rayon::join(|| search(0, half), || search(half, samples - half));
+        let mut all = a?;
+        all.extend(b?);
+        Ok(all)
     }
 }
 
@@ -98,7 +89,6 @@ fn in_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
         f()
     }
 }
-
 
 struct FastStepper<'a> {
     decoder: &'a FastDecoder,

@@ -119,9 +119,9 @@ impl PackedWeight {
                 let o = out.0.add(r0 * self.n);
                 #[cfg(target_arch = "x86_64")]
                 if self.half.is_some() {
-                    self.rows_dispatch::<true>(rows, xs, bias, o, p..p + 1);
+                    self.rows_dispatch::<true>(rows, xs, bias, o, p);
                 } else {
-                    self.rows_dispatch::<false>(rows, xs, bias, o, p..p + 1);
+                    self.rows_dispatch::<false>(rows, xs, bias, o, p);
                 }
                 r0 += rows;
             }
@@ -129,72 +129,69 @@ impl PackedWeight {
     }
 
     #[cfg(target_arch = "x86_64")]
-    unsafe fn rows_dispatch<const HALF: bool>(&self, rows: usize, xs: &[f32], bias: Option<&[f32]>, o: *mut f32, panels: std::ops::Range<usize>) {
+    unsafe fn rows_dispatch<const HALF: bool>(&self, rows: usize, xs: &[f32], bias: Option<&[f32]>, o: *mut f32, p: usize) {
         match rows {
-            6 => self.rows_avx512::<6, HALF>(xs, bias, o, panels),
-            5 => self.rows_avx512::<5, HALF>(xs, bias, o, panels),
-            4 => self.rows_avx512::<4, HALF>(xs, bias, o, panels),
-            3 => self.rows_avx512::<3, HALF>(xs, bias, o, panels),
-            2 => self.rows_avx512::<2, HALF>(xs, bias, o, panels),
-            _ => self.rows_avx512::<1, HALF>(xs, bias, o, panels),
+            6 => self.rows_avx512::<6, HALF>(xs, bias, o, p),
+            5 => self.rows_avx512::<5, HALF>(xs, bias, o, p),
+            4 => self.rows_avx512::<4, HALF>(xs, bias, o, p),
+            3 => self.rows_avx512::<3, HALF>(xs, bias, o, p),
+            2 => self.rows_avx512::<2, HALF>(xs, bias, o, p),
+            _ => self.rows_avx512::<1, HALF>(xs, bias, o, p),
         }
     }
 
-    /// `R` rows (`x` `[R, k]`, `out` their `[R, n]` output rows) through `panels`, reading
+    /// `R` rows (`x` `[R, k]`, `out` their `[R, n]` output rows) through panel `p`, reading
     /// the f16 panels when `HALF` (the caller checked `self.half` is there).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn rows_avx512<const R: usize, const HALF: bool>(&self, x: &[f32], bias: Option<&[f32]>, out: *mut f32, panels: std::ops::Range<usize>) {
+    unsafe fn rows_avx512<const R: usize, const HALF: bool>(&self, x: &[f32], bias: Option<&[f32]>, out: *mut f32, p: usize) {
         let (k, n) = (self.k, self.n);
         let mut tile = [0f32; MAX_ROWS * PANEL];
         let half = self.half.as_deref().unwrap_or(&[]);
-        for p in panels {
-            let w = self.data.as_ptr().add(p * k * PANEL);
-            let wh = half.as_ptr().wrapping_add(p * k * PANEL);
-            let mut acc = [[_mm512_setzero_ps(); 4]; R];
-            for kk in 0..k {
-                let (w0, w1, w2, w3) = if HALF {
-                    let wk = wh.add(kk * PANEL) as *const __m256i;
-                    (
-                        _mm512_cvtph_ps(_mm256_loadu_si256(wk)),
-                        _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(1))),
-                        _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(2))),
-                        _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(3))),
-                    )
-                } else {
-                    let wk = w.add(kk * PANEL);
-                    (_mm512_loadu_ps(wk), _mm512_loadu_ps(wk.add(16)), _mm512_loadu_ps(wk.add(32)), _mm512_loadu_ps(wk.add(48)))
-                };
-                for (r, a) in acc.iter_mut().enumerate() {
-                    let xb = _mm512_set1_ps(*x.get_unchecked(r * k + kk));
-                    a[0] = _mm512_fmadd_ps(xb, w0, a[0]);
-                    a[1] = _mm512_fmadd_ps(xb, w1, a[1]);
-                    a[2] = _mm512_fmadd_ps(xb, w2, a[2]);
-                    a[3] = _mm512_fmadd_ps(xb, w3, a[3]);
-                }
+        let w = self.data.as_ptr().add(p * k * PANEL);
+        let wh = half.as_ptr().wrapping_add(p * k * PANEL);
+        let mut acc = [[_mm512_setzero_ps(); 4]; R];
+        for kk in 0..k {
+            let (w0, w1, w2, w3) = if HALF {
+                let wk = wh.add(kk * PANEL) as *const __m256i;
+                (
+                    _mm512_cvtph_ps(_mm256_loadu_si256(wk)),
+                    _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(1))),
+                    _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(2))),
+                    _mm512_cvtph_ps(_mm256_loadu_si256(wk.add(3))),
+                )
+            } else {
+                let wk = w.add(kk * PANEL);
+                (_mm512_loadu_ps(wk), _mm512_loadu_ps(wk.add(16)), _mm512_loadu_ps(wk.add(32)), _mm512_loadu_ps(wk.add(48)))
+            };
+            for (r, a) in acc.iter_mut().enumerate() {
+                let xb = _mm512_set1_ps(*x.get_unchecked(r * k + kk));
+                a[0] = _mm512_fmadd_ps(xb, w0, a[0]);
+                a[1] = _mm512_fmadd_ps(xb, w1, a[1]);
+                a[2] = _mm512_fmadd_ps(xb, w2, a[2]);
+                a[3] = _mm512_fmadd_ps(xb, w3, a[3]);
             }
-            let c0 = p * PANEL;
-            let cols = (n - c0).min(PANEL);
-            for (r, a) in acc.iter().enumerate() {
-                let t = tile.as_mut_ptr().add(r * PANEL);
-                for (j, v) in a.iter().enumerate() {
-                    _mm512_storeu_ps(t.add(16 * j), *v);
-                }
-                let dst = std::slice::from_raw_parts_mut(out.add(r * n + c0), cols);
-                let src = &tile[r * PANEL..r * PANEL + cols];
-                match bias {
-                    Some(b) => {
-                        for ((d, &s), &b) in dst.iter_mut().zip(src).zip(&b[c0..c0 + cols]) {
-                            *d = s + b;
-                        }
+        }
+        let c0 = p * PANEL;
+        let cols = (n - c0).min(PANEL);
+        for (r, a) in acc.iter().enumerate() {
+            let t = tile.as_mut_ptr().add(r * PANEL);
+            for (j, v) in a.iter().enumerate() {
+                _mm512_storeu_ps(t.add(16 * j), *v);
+            }
+            let dst = std::slice::from_raw_parts_mut(out.add(r * n + c0), cols);
+            let src = &tile[r * PANEL..r * PANEL + cols];
+            match bias {
+                Some(b) => {
+                    for ((d, &s), &b) in dst.iter_mut().zip(src).zip(&b[c0..c0 + cols]) {
+                        *d = s + b;
                     }
-                    None => dst.copy_from_slice(src),
                 }
+                None => dst.copy_from_slice(src),
             }
         }
     }
 }
-
 
 /// The output pointer shared by the two halves of a split product (disjoint columns).
 #[derive(Clone, Copy)]
