@@ -70,7 +70,7 @@ fn main() -> anyhow::Result<()> {
             }).collect());
             median((0..iters).map(|_| {
                 let t = Instant::now();
-                std::hint::black_box(conv.forward_bf16(&xin, &xb, ep, 1).unwrap());
+                std::hint::black_box(conv.forward_bf16(&xb, ep, 1).unwrap());
                 t.elapsed().as_secs_f64() * 1e3
             }).collect())
         } else {

@@ -18,7 +18,7 @@ use surgscene::model::extractor::ConvBackend;
 use surgscene::model::init::init_model;
 use surgscene::model::extractor::Precision;
 use surgscene::model::kernels::amx::{self, bf16_to_f32, f32_to_bf16};
-use surgscene::model::kernels::{pool, Bf16Map, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+use surgscene::model::kernels::{pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
 
 const TOL: f32 = 1e-4;
 
@@ -117,7 +117,22 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
             let resp = PaddedNhwc::from_nchw(&res, out_pad).unwrap();
             let ep = Epilogue { residual: with_res.then_some(&resp), relu };
             let got = match &xb {
-                Some(xb) => fast.forward_bf16(&xin, xb, ep, out_pad).unwrap(),
+                Some(xb) => {
+                    let got = fast.forward_bf16(xb, ep, out_pad).unwrap();
+                    // The copy rounded in the epilogue is the rounded output, border and
+                    // slack included, written alone or beside the f32 output, which does
+                    // not change.
+                    let (same, both) = fast.forward_bf16_to(xb, ep, out_pad, Bf16Outputs::Both).unwrap();
+                    let (none, alone) = fast.forward_bf16_to(xb, ep, out_pad, Bf16Outputs::Bf16).unwrap();
+                    assert!(none.is_none());
+                    assert_eq!(same.unwrap().data, got.data, "case {i}: rounding in the epilogue changed the f32 output");
+                    let want16 = Bf16Map::from_f32(&got);
+                    for rounded in [both.unwrap(), alone.unwrap()] {
+                        assert_eq!(rounded.geometry(), want16.geometry());
+                        assert!(rounded.values() == want16.values(), "case {i}: the epilogue's bf16 copy differs from rounding the output");
+                    }
+                    got
+                }
                 None => fast.forward(&xin, ep, out_pad).unwrap(),
             };
             assert_eq!((got.h, got.w, got.c, got.pad), (oh, ow, c.cout, out_pad));
@@ -326,12 +341,18 @@ fn bf16_needs_sixteen_channel_outputs_and_a_matching_map() {
     assert!(e.contains("multiple of 16"), "{e}");
     let mut w = ConvWeights::from_oihw(&rand(&[16, 16, 3, 3]), None, 1, 1).unwrap();
     let x = PaddedNhwc::zeros(1, 8, 8, 16, 1);
-    let e = w.forward_bf16(&x, &Bf16Map::from_f32(&x), Epilogue::default(), 1).unwrap_err().to_string();
+    let e = w.forward_bf16(&Bf16Map::from_f32(&x), Epilogue::default(), 1).unwrap_err().to_string();
     assert!(e.contains("enable_bf16"), "{e}");
     w.enable_bf16().unwrap();
-    let other = PaddedNhwc::zeros(1, 8, 9, 16, 1);
-    let e = w.forward_bf16(&x, &Bf16Map::from_f32(&other), Epilogue::default(), 1).unwrap_err().to_string();
-    assert!(e.contains("geometry"), "{e}");
+    let other = PaddedNhwc::zeros(1, 8, 8, 32, 1);
+    let e = w.forward_bf16(&Bf16Map::from_f32(&other), Epilogue::default(), 1).unwrap_err().to_string();
+    assert!(e.contains("32 channels"), "{e}");
+    let narrow = PaddedNhwc::zeros(1, 8, 8, 16, 0);
+    let e = w.forward_bf16(&Bf16Map::from_f32(&narrow), Epilogue::default(), 1).unwrap_err().to_string();
+    assert!(e.contains("border"), "{e}");
+    let res = PaddedNhwc::zeros(1, 8, 9, 16, 1);
+    let e = w.forward_bf16(&Bf16Map::from_f32(&x), Epilogue { residual: Some(&res), relu: false }, 1).unwrap_err().to_string();
+    assert!(e.contains("residual"), "{e}");
 }
 
 /// The real error of bf16: a whole (random-weight) extractor in bf16 against f32. Stated

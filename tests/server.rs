@@ -14,6 +14,12 @@ use reqwest::multipart::{Form, Part};
 use serde_json::{json, Value};
 use surgscene::server::ServerConfig;
 
+/// Binary PPM (P6) of the pixels of an encoded image.
+fn ppm_of(encoded: &[u8]) -> Vec<u8> {
+    let rgb = image::load_from_memory(encoded).unwrap().to_rgb8();
+    [format!("P6\n{} {}\n255\n", rgb.width(), rgb.height()).as_bytes(), rgb.as_raw()].concat()
+}
+
 fn form(image: Vec<u8>, boxes: &Value) -> Form {
     // Like `curl -F image=@frame.png -F boxes=@boxes.json`: file parts with filenames.
     Form::new()
@@ -134,6 +140,16 @@ async fn a_frame_as_multipart_or_json_gives_the_same_report() {
     }
     assert!(b.get("seq").is_none() && b.get("session").is_none());
 
+    // The same pixels as binary PPM (raw RGB, no decoding): the same answer.
+    let f = Form::new().part("image", Part::bytes(ppm_of(&image)).file_name("frame.ppm")).text("boxes", boxes().to_string());
+    let r = client.post(srv.url("/v1/frames")).multipart(f).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let c: Value = r.json().await.unwrap();
+    schemas.check("served_report", &c);
+    for k in ["nodes", "edges", "caption"] {
+        assert_eq!(a[k], c[k], "{k} differs between PNG and PPM");
+    }
+
     // JPEG works too.
     let (status, _) = post_form(&client, &srv, form(jpeg(64, 48), &boxes())).await;
     assert_eq!(status, 200);
@@ -193,6 +209,8 @@ async fn bad_inputs_get_their_documented_errors_while_a_stream_keeps_working() {
         ("PNG bomb", form(png_claiming(100_000, 100_000), &boxes()), 413, "image_too_large", Some("image")),
         ("0x0 image", form(png_claiming(0, 0), &boxes()), 422, "invalid_image", Some("image")),
         ("empty image", form(vec![], &boxes()), 422, "invalid_image", Some("image")),
+        ("truncated PPM", form(ppm_of(&good)[..100].to_vec(), &boxes()), 422, "invalid_image", Some("image")),
+        ("grey PGM", form(b"P5\n2 2\n255\n\x00\x00\x00\x00".to_vec(), &boxes()), 415, "unsupported_image_format", Some("image")),
         ("GIF", form(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec(), &boxes()), 415, "unsupported_image_format", Some("image")),
         ("missing image", Form::new().text("boxes", boxes().to_string()), 400, "missing_field", Some("image")),
         ("missing boxes", Form::new().part("image", Part::bytes(good.clone()).file_name("f.png")), 400, "missing_field", Some("boxes")),

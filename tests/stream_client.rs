@@ -40,7 +40,7 @@ async fn lockstep_sends_a_sequence_with_its_xml_boxes_and_answers_every_frame() 
     assert_eq!(files.len(), 4);
     // The dataset root is not a frame folder; the error names a sequence to pass instead.
     let err = list_frames(dir.path(), None).unwrap_err().to_string();
-    assert!(err.contains("no .png/.jpg frames") && err.contains("seq_1"), "{err}");
+    assert!(err.contains("no .png/.jpg/.ppm frames") && err.contains("seq_1"), "{err}");
     assert_eq!(files[0].name, "frame000.jpg");
     // The XML's objects, tissue first, as the server spells the classes.
     assert_eq!(files[0].boxes[0].label, "kidney");

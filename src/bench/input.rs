@@ -14,6 +14,9 @@ pub enum Encoding {
     Jpeg,
     /// PNG (the EndoVis18 files).
     Png,
+    /// Binary PPM (P6): raw 8-bit RGB behind a one-line header, nothing to decode (a capture
+    /// card's frames sent as they are).
+    Ppm,
 }
 
 /// One encoded frame and its boxes.
@@ -24,6 +27,11 @@ pub struct BenchFrame {
     pub encoded: Vec<u8>,
     pub encoding: Encoding,
     pub boxes: Vec<BoxInput>,
+}
+
+/// Binary PPM (P6) of an RGB image: the one-line header and the pixels as they are.
+pub fn encode_ppm(img: &image::RgbImage) -> Vec<u8> {
+    [format!("P6\n{} {}\n255\n", img.width(), img.height()).as_bytes(), img.as_raw()].concat()
 }
 
 /// Render frame `index` of synthetic sequence 0 (source domain) at `width × height`, encode
@@ -78,6 +86,7 @@ pub fn synthetic_frame(
     match encoding {
         Encoding::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut encoded, 90).encode_image(&frame.image)?,
         Encoding::Png => frame.image.write_to(&mut std::io::Cursor::new(&mut encoded), image::ImageFormat::Png)?,
+        Encoding::Ppm => encoded = encode_ppm(&frame.image),
     }
     Ok(BenchFrame { width, height, encoded, encoding, boxes })
 }

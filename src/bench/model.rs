@@ -251,7 +251,11 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
     let mut caption = String::new();
     for i in 0..o.warmup + o.iters {
         let t0 = Instant::now();
-        let image = image::load_from_memory(&frame.encoded).context("decoding the benchmark frame")?.to_rgb8();
+        // The server's own header check and decoder (JPEG/PNG via `image`, PPM by one copy).
+        let limits = crate::server::limits::Limits::default();
+        let image = crate::server::limits::check_image(&frame.encoded, &limits)
+            .and_then(|checked| crate::server::limits::decode(&checked, &limits))
+            .map_err(|e| anyhow::anyhow!("decoding the benchmark frame: {}", e.message))?;
         let decode = t0.elapsed().as_secs_f64() * 1e3;
         let report = model.infer(&image, &frame.boxes).map_err(|e| anyhow::anyhow!("the model refused the benchmark frame: {e}"))?;
         let t = Instant::now();

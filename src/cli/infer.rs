@@ -13,7 +13,7 @@ pub struct Args {
     /// Weights folder (default: the bundled `weights/`).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// The frame (PNG or JPEG).
+    /// The frame (PNG, JPEG or binary PPM).
     #[arg(long)]
     pub image: PathBuf,
     /// JSON array `[{"label": "kidney", "box": [xmin, ymin, xmax, ymax]}, …]`, inclusive pixels.

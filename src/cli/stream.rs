@@ -15,7 +15,7 @@ pub struct Args {
     /// The server, e.g. http://127.0.0.1:8080.
     #[arg(long, default_value = "http://127.0.0.1:8080")]
     pub server: String,
-    /// Folder of PNG/JPEG frames (or an EndoVis18/TORS sequence folder with left_frames/ or resized_frames/).
+    /// Folder of PNG/JPEG/PPM frames (or an EndoVis18/TORS sequence folder with left_frames/ or resized_frames/).
     #[arg(long)]
     pub frames: PathBuf,
     /// Where boxes come from: per-frame annotation XML (`<stem>.xml` beside the image or in ../xml/)

@@ -1,5 +1,5 @@
 //! A folder of frames with their boxes, for `surgscene stream`: the images of an EndoVis18/TORS
-//! sequence (or any folder of PNG/JPEG files), boxes from the per-frame annotation XML (read
+//! sequence (or any folder of PNG/JPEG/PPM files), boxes from the per-frame annotation XML (read
 //! with the dataset reader) or from a `BOXES.json` per frame. Boxes are all read and checked
 //! before the first frame goes out; images are read one at a time as they are sent.
 
@@ -38,14 +38,14 @@ pub fn image_dir(dir: &Path) -> PathBuf {
     dir.to_path_buf()
 }
 
-/// Every PNG/JPEG of the folder in name order, each with its boxes. `from: None` takes the XML
+/// Every PNG/JPEG/PPM of the folder in name order, each with its boxes. `from: None` takes the XML
 /// when there is one, else the JSON.
 pub fn list_frames(dir: &Path, from: Option<BoxesFrom>) -> Result<Vec<FrameFile>, ClientError> {
     let images_dir = image_dir(dir);
     let entries = std::fs::read_dir(&images_dir).map_err(|e| ClientError::Frame(format!("{}: cannot list the folder: {e}", images_dir.display())))?;
     let mut images: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && p.extension().and_then(|x| x.to_str()).is_some_and(|x| matches!(x.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")))
+        .filter(|p| p.is_file() && p.extension().and_then(|x| x.to_str()).is_some_and(|x| matches!(x.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg" | "ppm")))
         .collect();
     images.sort();
     if images.is_empty() {
@@ -54,7 +54,7 @@ pub fn list_frames(dir: &Path, from: Option<BoxesFrom>) -> Result<Vec<FrameFile>
             Ok(seqs) if !seqs.is_empty() => format!(" (it holds sequences: pass one, e.g. {})", seqs[0].path.display()),
             _ => String::new(),
         };
-        return Err(ClientError::Frame(format!("{}: no .png/.jpg frames in this folder{hint}", images_dir.display())));
+        return Err(ClientError::Frame(format!("{}: no .png/.jpg/.ppm frames in this folder{hint}", images_dir.display())));
     }
     images
         .into_iter()

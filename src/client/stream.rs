@@ -79,7 +79,7 @@ pub struct StreamTarget {
 pub struct OutgoingFrame {
     /// For the per-frame lines (e.g. the file name).
     pub name: String,
-    /// PNG or JPEG bytes.
+    /// PNG, JPEG or binary PPM bytes.
     pub image: Vec<u8>,
     pub boxes: Vec<BoxInput>,
 }

@@ -2,7 +2,7 @@
 //!
 //! Protocol (examples in `proto/README.md`): the client sends `hello`, the server answers
 //! `ready`; then per frame a `frame` header (seq, boxes) followed by one binary message with
-//! the JPEG/PNG bytes (or the header carries `image` as base64). Every frame gets exactly one
+//! the JPEG/PNG/PPM bytes (or the header carries `image` as base64). Every frame gets exactly one
 //! answer, in the order sent: `report`, `dropped` or `error` with its seq. When the client sends
 //! faster than the model runs, the newest frame wins: a frame still waiting in the engine queue
 //! is replaced by the next one of the same stream and answered `dropped: superseded`.

@@ -7,7 +7,7 @@ use candle_core::{bail, Device, Result, Tensor};
 use super::cifar_resnet::{BasicBlock, CifarResNet18};
 use super::conv_bn::ConvBn;
 use super::imagenet_resnet::ImageNetResNet18;
-use crate::model::kernels::{pool, Bf16Map, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+use crate::model::kernels::{pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
 
 /// Conv → [CBS depthwise] → + bias, with the epilogue after the last linear op.
 struct FastUnit {
@@ -28,19 +28,29 @@ impl FastUnit {
         })
     }
 
-    /// `xb`: `x` rounded to bf16, given when some unit reading `x` computes in bf16.
-    fn forward(&self, x: &PaddedNhwc, xb: Option<&Bf16Map>, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
-        let conv = |ep, pad| match xb {
-            Some(xb) if self.conv.has_bf16() => self.conv.forward_bf16(x, xb, ep, pad),
-            _ => self.conv.forward(x, ep, pad),
-        };
-        match &self.cbs {
-            None => conv(ep, out_pad),
-            Some(dw) => {
-                let y = conv(Epilogue::default(), 1)?;
-                dw.forward(&y, ep, out_pad)
+    /// `act(unit(x) + bias + residual)` as the maps `want` names. A bf16 conv reads `x.bf16`
+    /// and writes the rounded copy in its own epilogue; otherwise the f32 result is rounded
+    /// after, where asked.
+    fn forward(&self, x: &Act, ep: Epilogue, out_pad: usize, want: Want) -> Result<Act> {
+        let xb = x.bf16.as_ref().filter(|_| self.conv.has_bf16());
+        match (&self.cbs, xb) {
+            (None, Some(xb)) => {
+                let (f32, bf16) = self.conv.forward_bf16_to(xb, ep, out_pad, Bf16Outputs::new(want.f32, want.bf16))?;
+                Ok(Act { f32, bf16 })
+            }
+            (None, None) => Act::from_f32(self.conv.forward(x.f32()?, ep, out_pad)?, want),
+            (Some(dw), _) => {
+                let y = match xb {
+                    Some(xb) => self.conv.forward_bf16(xb, Epilogue::default(), 1)?,
+                    None => self.conv.forward(x.f32()?, Epilogue::default(), 1)?,
+                };
+                Act::from_f32(dw.forward(&y, ep, out_pad)?, want)
             }
         }
+    }
+
+    fn reads_bf16(&self) -> bool {
+        self.conv.has_bf16()
     }
 
     /// bf16 where the conv can (output channels a multiple of 16); the CBS depthwise kernel
@@ -55,9 +65,37 @@ impl FastUnit {
     }
 }
 
-/// `x` rounded to bf16 if any of `units` will read it in bf16.
-fn bf16_input(x: &PaddedNhwc, units: &[Option<&FastUnit>]) -> Option<Bf16Map> {
-    units.iter().flatten().any(|u| u.conv.has_bf16()).then(|| Bf16Map::from_f32(x))
+/// One activation map as its consumers need it: f32 (f32 convs, residuals, the max-pool, the
+/// trunk's output), bf16 (the input of bf16 convs), or both. Dropping the f32 copy of a map
+/// only bf16 convs read (a block's inner map) saves writing it; the bf16 values are the same
+/// either way, so the answers do not change.
+struct Act {
+    f32: Option<PaddedNhwc>,
+    bf16: Option<Bf16Map>,
+}
+
+/// Which forms of a map its consumers read.
+#[derive(Clone, Copy)]
+struct Want {
+    f32: bool,
+    bf16: bool,
+}
+
+impl Act {
+    /// An f32 result (the input, the max-pool's output, an f32 conv's or CBS unit's), rounded
+    /// to bf16 where wanted.
+    fn from_f32(y: PaddedNhwc, want: Want) -> Result<Self> {
+        let bf16 = want.bf16.then(|| Bf16Map::from_f32(&y));
+        Ok(Self { f32: Some(y), bf16 })
+    }
+
+    fn f32(&self) -> Result<&PaddedNhwc> {
+        self.f32.as_ref().ok_or_else(|| candle_core::Error::Msg("fast extractor: an f32 map was needed but only its bf16 copy was kept".into()))
+    }
+
+    fn into_f32(self) -> Result<PaddedNhwc> {
+        self.f32.ok_or_else(|| candle_core::Error::Msg("fast extractor: the trunk's output was not kept in f32".into()))
+    }
 }
 
 struct FastBlock {
@@ -75,22 +113,27 @@ impl FastBlock {
         })
     }
 
-    /// Every map between blocks has a border of 1: what the 3×3 convs read as padding.
-    fn forward(&self, x: &PaddedNhwc) -> Result<PaddedNhwc> {
-        // conv1 and the shortcut read the same map: round it once.
-        let xb = bf16_input(x, &[Some(&self.conv1), self.shortcut.as_ref()]);
-        let h = self.conv1.forward(x, xb.as_ref(), Epilogue { residual: None, relu: true }, 1)?;
+    /// Every map between blocks has a border of 1: what the 3×3 convs read as padding. `want`:
+    /// the forms of the output the next block (or the trunk's end) reads.
+    fn forward(&self, x: &Act, want: Want) -> Result<Act> {
+        let inner = Want { f32: !self.conv2.reads_bf16(), bf16: self.conv2.reads_bf16() };
+        let h = self.conv1.forward(x, Epilogue { residual: None, relu: true }, 1, inner)?;
         let s;
         let residual = match &self.shortcut {
             Some(sc) => {
-                s = sc.forward(x, xb.as_ref(), Epilogue::default(), 1)?;
+                s = sc.forward(x, Epilogue::default(), 1, Want { f32: true, bf16: false })?.into_f32()?;
                 &s
             }
-            None => x,
+            None => x.f32()?,
         };
-        drop(xb);
-        let hb = bf16_input(&h, &[Some(&self.conv2)]);
-        self.conv2.forward(&h, hb.as_ref(), Epilogue { residual: Some(residual), relu: true }, 1)
+        self.conv2.forward(&h, Epilogue { residual: Some(residual), relu: true }, 1, want)
+    }
+
+    /// The forms of its input this block reads: bf16 where conv1 or the shortcut computes in
+    /// bf16, f32 where one of them does not, and f32 for the identity residual.
+    fn input_wants(&self) -> Want {
+        let units = || [Some(&self.conv1), self.shortcut.as_ref()].into_iter().flatten();
+        Want { f32: self.shortcut.is_none() || units().any(|u| !u.reads_bf16()), bf16: units().any(FastUnit::reads_bf16) }
     }
 
     fn units_mut(&mut self) -> impl Iterator<Item = &mut FastUnit> {
@@ -165,18 +208,28 @@ impl FastResNet18 {
         std::iter::once(&mut self.stem).chain(self.blocks.iter_mut().flat_map(FastBlock::units_mut))
     }
 
-    /// `x [B, 3, H, W]` → the last block's output, padded NHWC.
+    /// `x [B, 3, H, W]` → the last block's output, padded NHWC. In bf16 each map is rounded
+    /// once, by the conv that writes it where it can, and kept in f32 only where something
+    /// reads it in f32 (`Act`).
     pub fn trunk(&self, x: &Tensor) -> Result<PaddedNhwc> {
-        let mut h = PaddedNhwc::from_nchw(x, self.stem.conv.padding)?;
-        let hb = bf16_input(&h, &[Some(&self.stem)]);
-        h = self.stem.forward(&h, hb.as_ref(), Epilogue { residual: None, relu: true }, 1)?;
-        if let Stem::ImageNet = self.stem_kind {
-            h = pool::max_pool_3x3_s2(&h, 1)?;
+        let stem_in = Want { f32: !self.stem.reads_bf16(), bf16: self.stem.reads_bf16() };
+        let x = Act::from_f32(PaddedNhwc::from_nchw(x, self.stem.conv.padding)?, stem_in)?;
+        let output = Want { f32: true, bf16: false };
+        let first_wants = self.blocks.first().map_or(output, FastBlock::input_wants);
+        let stem_ep = Epilogue { residual: None, relu: true };
+        let mut h = match self.stem_kind {
+            // The stem's own output feeds only the max-pool (f32).
+            Stem::ImageNet => {
+                let y = self.stem.forward(&x, stem_ep, 1, output)?.into_f32()?;
+                Act::from_f32(pool::max_pool_3x3_s2(&y, 1)?, first_wants)?
+            }
+            Stem::Cifar => self.stem.forward(&x, stem_ep, 1, first_wants)?,
+        };
+        drop(x);
+        for (i, b) in self.blocks.iter().enumerate() {
+            h = b.forward(&h, self.blocks.get(i + 1).map_or(output, FastBlock::input_wants))?;
         }
-        for b in &self.blocks {
-            h = b.forward(&h)?;
-        }
-        Ok(h)
+        h.into_f32()
     }
 
     /// CIFAR variant: pooled features `[B, C]`.

@@ -145,23 +145,30 @@ impl ConvWeights {
 
     /// Check `x` and the residual against the weights and allocate the (zero) output map.
     pub(super) fn output_for(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
-        if x.c != self.cin {
-            bail!("fast conv: input has {} channels, the weights expect {}", x.c, self.cin);
+        let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
+        Ok(PaddedNhwc::zeros(x.batch, oh, ow, self.cout, out_pad))
+    }
+
+    /// The output size for an input of this geometry, once the input and the residual are
+    /// checked against the weights.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn check_output(&self, batch: usize, h: usize, w: usize, c: usize, pad: usize, ep: Epilogue, out_pad: usize) -> Result<(usize, usize)> {
+        if c != self.cin {
+            bail!("fast conv: input has {c} channels, the weights expect {}", self.cin);
         }
-        if x.pad < self.padding {
-            bail!("fast conv: input border {} is narrower than the conv padding {}", x.pad, self.padding);
+        if pad < self.padding {
+            bail!("fast conv: input border {pad} is narrower than the conv padding {}", self.padding);
         }
-        let (oh, ow) = self.out_size(x.h, x.w)?;
-        let out = PaddedNhwc::zeros(x.batch, oh, ow, self.cout, out_pad);
+        let (oh, ow) = self.out_size(h, w)?;
         if let Some(r) = ep.residual {
-            if !r.same_geometry(&out) {
+            if (r.batch, r.h, r.w, r.c, r.pad) != (batch, oh, ow, self.cout, out_pad) {
                 bail!(
-                    "fast conv: residual is {}×{}×{}×{} (pad {}), the output {}×{}×{}×{} (pad {})",
-                    r.batch, r.h, r.w, r.c, r.pad, out.batch, out.h, out.w, out.c, out.pad
+                    "fast conv: residual is {}×{}×{}×{} (pad {}), the output {batch}×{oh}×{ow}×{} (pad {out_pad})",
+                    r.batch, r.h, r.w, r.c, r.pad, self.cout
                 );
             }
         }
-        Ok(out)
+        Ok((oh, ow))
     }
 
     /// Tile size: at most `MAX_TILE_ROWS`, and a whole number of tiles per thread.

@@ -16,13 +16,15 @@
 //! f32 accumulator tiles; A and B tiles are reloaded per K step (the 2×2 pattern whose rate
 //! `bench::peak` measures). Rows of the output are split across rayon tasks.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{bail, Result};
 use rayon::prelude::*;
 
 use super::amx::{self, f32_to_bf16, TileConfig};
 use super::conv::{ConvWeights, SendPtr};
 use super::epilogue::Epilogue;
-use super::nhwc::PaddedNhwc;
+use super::nhwc::{PaddedNhwc, Unfilled};
 use super::simd::simd_fn;
 
 /// K values per A-tile row / B-tile pair-row group: 64 bytes of bf16.
@@ -34,10 +36,60 @@ const M_TILE: usize = 16;
 /// bf16 elements of one B tile (16 rows × 32).
 const B_TILE_LEN: usize = 16 * K_CHUNK;
 
+/// bf16 values starting on a 64-byte boundary. A tile row is 64 bytes; from a plain `Vec`
+/// (16-byte aligned: large blocks come from `mmap` at page + 16) every row of every B tile and
+/// of every A tile with Cin ≥ 32 straddles two cache lines, which doubles the lines
+/// `TILELOADD` touches (measured: `examples/conv_layers.rs`, docs/PERFORMANCE.md).
+#[derive(Clone, Debug)]
+struct AlignedBf16 {
+    buf: Vec<u16>,
+    /// Elements skipped at the front of `buf` to reach the boundary.
+    start: usize,
+    len: usize,
+}
+
+impl AlignedBf16 {
+    const ALIGN: usize = 64;
+    const ALIGN_ELEMS: usize = Self::ALIGN / std::mem::size_of::<u16>();
+
+    /// Zeroed on all threads (one-thread `memset` of a multi-MB map costs as much as a conv;
+    /// see `PaddedNhwc::zeros`).
+    fn zeros(len: usize) -> Self {
+        let total = len + Self::ALIGN_ELEMS;
+        let mut buf: Vec<u16> = Vec::with_capacity(total);
+        buf.spare_capacity_mut()[..total].par_chunks_mut(1 << 15).for_each(|chunk| {
+            for v in chunk {
+                v.write(0);
+            }
+        });
+        // SAFETY: all `total` elements were initialised just above.
+        unsafe { buf.set_len(total) };
+        let start = buf.as_ptr().align_offset(64);
+        debug_assert!(start < Self::ALIGN_ELEMS);
+        Self { buf, start, len }
+    }
+
+    fn as_slice(&self) -> &[u16] {
+        &self.buf[self.start..self.start + self.len]
+    }
+
+    fn as_mut_slice(&mut self) -> &mut [u16] {
+        &mut self.buf[self.start..self.start + self.len]
+    }
+
+    fn as_ptr(&self) -> *const u16 {
+        self.as_slice().as_ptr()
+    }
+}
+
+/// Four 16 × 16 f32 accumulator tiles, stored on 64-byte lines.
+#[repr(C, align(64))]
+struct AccTiles([f32; 4 * M_TILE * N_TILE]);
+
 /// A padded NHWC map rounded to bf16, with zero slack after it so the last chunk of the last
 /// pixel can be read whole. Same geometry (and `offset`) as the f32 map it came from.
 pub struct Bf16Map {
-    data: Vec<u16>,
+    data: AlignedBf16,
     batch: usize,
     h: usize,
     w: usize,
@@ -47,14 +99,62 @@ pub struct Bf16Map {
 
 impl Bf16Map {
     pub fn from_f32(x: &PaddedNhwc) -> Self {
-        let mut data = vec![0u16; x.data.len() + K_CHUNK];
+        let mut map = Self::zeros(x.batch, x.h, x.w, x.c, x.pad);
         const CHUNK: usize = 1 << 14;
-        data[..x.data.len()].par_chunks_mut(CHUNK).zip(x.data.par_chunks(CHUNK)).for_each(|(d, s)| round_to_bf16(d, s));
-        Self { data, batch: x.batch, h: x.h, w: x.w, c: x.c, pad: x.pad }
+        map.data.as_mut_slice()[..x.data.len()].par_chunks_mut(CHUNK).zip(x.data.par_chunks(CHUNK)).for_each(|(d, s)| round_to_bf16(d, s));
+        map
     }
 
-    fn matches(&self, x: &PaddedNhwc) -> bool {
-        (self.batch, self.h, self.w, self.c, self.pad) == (x.batch, x.h, x.w, x.c, x.pad) && self.data.len() == x.data.len() + K_CHUNK
+    /// All zero (border, interior and slack).
+    fn zeros(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        let len = batch * (h + 2 * pad) * (w + 2 * pad) * c;
+        Self { data: AlignedBf16::zeros(len + K_CHUNK), batch, h, w, c, pad }
+    }
+
+    /// The rounded values in the f32 map's layout (border included), then the zero slack.
+    pub fn values(&self) -> &[u16] {
+        self.data.as_slice()
+    }
+
+    /// (batch, h, w, channels, border): the geometry of the f32 map it stands for.
+    pub fn geometry(&self) -> (usize, usize, usize, usize, usize) {
+        (self.batch, self.h, self.w, self.c, self.pad)
+    }
+
+    fn hp(&self) -> usize {
+        self.h + 2 * self.pad
+    }
+
+    fn wp(&self) -> usize {
+        self.w + 2 * self.pad
+    }
+}
+
+/// Which maps a bf16 conv writes: the f32 output, its bf16 rounding (the next bf16 conv's
+/// input, written from the same registers instead of by a second pass over the map), or both
+/// (a block's output is also the next block's f32 residual).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bf16Outputs {
+    F32,
+    Bf16,
+    Both,
+}
+
+impl Bf16Outputs {
+    pub fn new(f32: bool, bf16: bool) -> Self {
+        match (f32, bf16) {
+            (_, false) => Self::F32,
+            (false, true) => Self::Bf16,
+            (true, true) => Self::Both,
+        }
+    }
+
+    fn f32(self) -> bool {
+        self != Self::Bf16
+    }
+
+    fn bf16(self) -> bool {
+        self != Self::F32
     }
 }
 
@@ -71,7 +171,7 @@ simd_fn! {
 /// output channel `n`, the pair of K values `2r, 2r + 1`.
 #[derive(Clone, Debug)]
 pub struct Bf16Tiles {
-    tiles: Vec<u16>,
+    tiles: AlignedBf16,
     /// K chunks per kernel row: ⌈k·Cin / 32⌉.
     chunks: usize,
 }
@@ -96,7 +196,8 @@ impl ConvWeights {
         let run = k * cin;
         let chunks = run.div_ceil(K_CHUNK);
         let n_tiles = cout / N_TILE;
-        let mut tiles = vec![0u16; n_tiles * k * chunks * B_TILE_LEN];
+        let mut packed = AlignedBf16::zeros(n_tiles * k * chunks * B_TILE_LEN);
+        let tiles = packed.as_mut_slice();
         for nt in 0..n_tiles {
             for dy in 0..k {
                 for j in 0..chunks {
@@ -114,7 +215,7 @@ impl ConvWeights {
                 }
             }
         }
-        self.bf16 = Some(Bf16Tiles { tiles, chunks });
+        self.bf16 = Some(Bf16Tiles { tiles: packed, chunks });
         Ok(())
     }
 
@@ -127,20 +228,45 @@ impl ConvWeights {
         self.bf16.is_some()
     }
 
-    /// `act(conv(x) + bias + residual)` with bf16 products: `xb` is `x` rounded
-    /// (`Bf16Map::from_f32(x)`, shared by the convs that read the same map).
-    pub fn forward_bf16(&self, x: &PaddedNhwc, xb: &Bf16Map, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
-        let Some(tiles) = &self.bf16 else { bail!("bf16 convolution: call enable_bf16 first") };
-        if !xb.matches(x) {
-            bail!("bf16 convolution: the bf16 map does not match the f32 input's geometry");
-        }
-        let mut out = self.output_for(x, ep, out_pad)?;
-        self.run_tiles(tiles, x, xb, ep, &mut out);
-        Ok(out)
+    /// `act(conv(x) + bias + residual)` with bf16 products, from `xb`, the input rounded to
+    /// bf16 (`Bf16Map::from_f32(x)`, or what the conv that wrote `x` gave; shared by the convs
+    /// that read the same map). The f32 output.
+    pub fn forward_bf16(&self, xb: &Bf16Map, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
+        Ok(self.forward_bf16_to(xb, ep, out_pad, Bf16Outputs::F32)?.0.expect("f32 output asked for"))
     }
 
-    fn run_tiles(&self, tiles: &Bf16Tiles, x: &PaddedNhwc, xb: &Bf16Map, ep: Epilogue, out: &mut PaddedNhwc) {
-        let (oh, ow, cout, s, k) = (out.h, out.w, self.cout, self.stride, self.k);
+    /// [`forward_bf16`](Self::forward_bf16) writing the maps `outputs` names; the bf16 one
+    /// equals `Bf16Map::from_f32` of the f32 one, border and slack included.
+    pub fn forward_bf16_to(&self, xb: &Bf16Map, ep: Epilogue, out_pad: usize, outputs: Bf16Outputs) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+        let Some(tiles) = &self.bf16 else { bail!("bf16 convolution: call enable_bf16 first") };
+        let (batch, h, w, c, pad) = xb.geometry();
+        let (oh, ow) = self.check_output(batch, h, w, c, pad, ep, out_pad)?;
+        let cout = self.cout;
+        // Only the borders are zeroed: the tiles write every interior value (next comment).
+        let mut out = outputs.f32().then(|| Unfilled::new(batch, oh, ow, cout, out_pad, 0, std::mem::align_of::<f32>(), 0f32));
+        let mut rounded = outputs.bf16().then(|| Unfilled::new(batch, oh, ow, cout, out_pad, K_CHUNK, AlignedBf16::ALIGN, 0u16));
+        let dst = out.as_mut().map(|u| SendPtr(u.ptr()));
+        let dst16 = rounded.as_mut().map(|u| SendPtr16(u.ptr()));
+        self.run_tiles(tiles, xb, ep, (oh, ow, out_pad), dst, dst16);
+        // SAFETY: `run_tiles` wrote every interior value of both maps: every output row (the
+        // tasks cover `0..batch·oh`), every pixel of a row (16-pixel segments, the last one
+        // moved left to end at the row's end), every channel (`cout` is a multiple of 16, which
+        // `enable_bf16` checked, and the tile pairs cover all 16-channel tiles).
+        let out = out.map(|u| {
+            let (data, start) = unsafe { u.assume_filled() };
+            debug_assert_eq!(start, 0, "f32 maps start at their allocation");
+            PaddedNhwc { data, batch, h: oh, w: ow, c: cout, pad: out_pad }
+        });
+        let rounded = rounded.map(|u| {
+            let (buf, start) = unsafe { u.assume_filled() };
+            let len = buf.len() - start;
+            Bf16Map { data: AlignedBf16 { buf, start, len }, batch, h: oh, w: ow, c: cout, pad: out_pad }
+        });
+        Ok((out, rounded))
+    }
+
+    fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, (oh, ow, op): (usize, usize, usize), dst: Option<SendPtr>, dst16: Option<SendPtr16>) {
+        let (cout, s, k) = (self.cout, self.stride, self.k);
         let off = x.pad - self.padding;
         let m_rows = ow.min(M_TILE);
         let segs_per_row = ow.div_ceil(m_rows);
@@ -153,10 +279,9 @@ impl ConvWeights {
         // Byte strides: between the A rows of neighbouring output pixels, and between kernel rows.
         let a_stride = s * self.cin * 2;
         let dy_step = x.wp() * self.cin;
-        let xin = xb.data.as_ptr() as usize;
-        let dst = SendPtr(out.data.as_mut_ptr());
+        let xin = x.data.as_ptr() as usize;
         let bias = self.bias.as_deref();
-        let (ohp, owp, op) = (out.hp(), out.wp(), out.pad);
+        let (ohp, owp) = (oh + 2 * op, ow + 2 * op);
 
         let mut cfg = TileConfig::new();
         for t in 0..4 {
@@ -178,9 +303,9 @@ impl ConvWeights {
                     (a, o)
                 })
                 .collect();
-            let mut acc = [0f32; 4 * M_TILE * N_TILE];
+            let mut acc = AccTiles([0f32; 4 * M_TILE * N_TILE]);
             // SAFETY: AMX is available (checked in `enable_bf16`, which made `tiles`). A reads
-            // stay inside `xb.data`: a run starts at a valid pixel and reads at most
+            // stay inside `x.data`: a run starts at a valid pixel and reads at most
             // `chunks·32 ≤ k·Cin + 31` values, within the map or its 32-value slack. B reads are
             // within `tiles`. Tile stores go to `acc`.
             unsafe {
@@ -201,17 +326,19 @@ impl ConvWeights {
                                 amx::step(a0.add(ka), a1.add(ka), a_stride, b0.add(kb), b1.add(kb), two_m, two_n);
                             }
                         }
-                        amx::store_accumulators(acc.as_mut_ptr());
+                        amx::store_accumulators(acc.0.as_mut_ptr());
                         for (si, &(_, o)) in pair.iter().enumerate() {
                             for q in 0..if two_n { 2 } else { 1 } {
                                 let n0 = (nt + q) * N_TILE;
                                 let len = (m_rows - 1) * cout + N_TILE;
-                                // SAFETY: this task owns every pixel of its rows; the slice
-                                // covers pixels o.. of this segment only.
-                                let d = std::slice::from_raw_parts_mut(dst.at(o + n0), len);
+                                // SAFETY: this task owns every pixel of its rows, in both
+                                // output maps (same layout); the slices cover pixels o.. of
+                                // this segment only.
+                                let d = dst.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len));
+                                let d16 = dst16.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len));
                                 let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
                                 let t = si * 2 + q;
-                                store_tile(d, cout, &acc[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
+                                store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
                             }
                         }
                     }
@@ -222,27 +349,51 @@ impl ConvWeights {
     }
 }
 
+/// [`SendPtr`] for the rounded output map.
+#[derive(Clone, Copy)]
+struct SendPtr16(*mut u16);
+unsafe impl Send for SendPtr16 {}
+unsafe impl Sync for SendPtr16 {}
+
+impl SendPtr16 {
+    fn at(self, offset: usize) -> *mut u16 {
+        self.0.wrapping_add(offset)
+    }
+}
+
 simd_fn! {
-    /// One accumulator tile into the output: row `i` (pixel `i` of the segment) goes to
-    /// `dst[i·stride..][..16]` as `act(acc + bias + res)`.
+    /// One accumulator tile into the output: row `i` (pixel `i` of the segment) is
+    /// `act(acc + bias + res)`, written to `dst[i·stride..][..16]` and rounded to `dst16` at
+    /// the same place (each where given; the maps' interiors are not initialised before).
     #[allow(clippy::too_many_arguments)]
-    fn store_tile(dst: &mut [f32], stride: usize, acc: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, relu: bool, rows: usize) {
+    fn store_tile(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, stride: usize, acc: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, relu: bool, rows: usize) {
+        let (mut dst, mut dst16) = (dst, dst16);
         for i in 0..rows {
-            let d = &mut dst[i * stride..i * stride + N_TILE];
-            d.copy_from_slice(&acc[i * N_TILE..(i + 1) * N_TILE]);
+            let mut v = [0f32; N_TILE];
+            v.copy_from_slice(&acc[i * N_TILE..(i + 1) * N_TILE]);
             if let Some(b) = bias {
-                for (v, b) in d.iter_mut().zip(b) {
+                for (v, b) in v.iter_mut().zip(b) {
                     *v += *b;
                 }
             }
             if let Some(r) = res {
-                for (v, r) in d.iter_mut().zip(&r[i * stride..i * stride + N_TILE]) {
+                for (v, r) in v.iter_mut().zip(&r[i * stride..i * stride + N_TILE]) {
                     *v += *r;
                 }
             }
             if relu {
-                for v in d.iter_mut() {
+                for v in v.iter_mut() {
                     *v = v.max(0.0);
+                }
+            }
+            if let Some(d) = dst.as_deref_mut() {
+                for (d, v) in d[i * stride..i * stride + N_TILE].iter_mut().zip(&v) {
+                    d.write(*v);
+                }
+            }
+            if let Some(d16) = dst16.as_deref_mut() {
+                for (r, v) in d16[i * stride..i * stride + N_TILE].iter_mut().zip(&v) {
+                    r.write(f32_to_bf16(*v));
                 }
             }
         }

@@ -14,7 +14,7 @@ pub mod pool;
 pub mod simd;
 
 pub use conv::ConvWeights;
-pub use conv_bf16::Bf16Map;
+pub use conv_bf16::{Bf16Map, Bf16Outputs};
 pub use depthwise::DepthwiseWeights;
 pub use epilogue::Epilogue;
 pub use nhwc::PaddedNhwc;

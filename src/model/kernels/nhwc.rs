@@ -113,6 +113,74 @@ impl PaddedNhwc {
     }
 }
 
+/// A padded NHWC buffer whose border (and `slack` values after it, and any lead-in before an
+/// aligned start) is zero and whose interior is not written yet: for a kernel that writes every
+/// interior value anyway, zero-filling it first is one more pass over a map that does not fit
+/// in cache (issue #8). The kernel writes through [`Unfilled::ptr`], then
+/// [`Unfilled::assume_filled`] hands out the values.
+pub(crate) struct Unfilled<T> {
+    buf: Vec<T>,
+    /// Index of the first value (`buf` may start before a requested alignment).
+    start: usize,
+    /// Values written once filled: lead-in, map, slack.
+    total: usize,
+}
+
+impl<T: Copy + Send + Sync> Unfilled<T> {
+    /// `batch` images of `(h + 2·pad) × (w + 2·pad) × c` values starting on an `align`-byte
+    /// boundary, then `slack` values.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn new(batch: usize, h: usize, w: usize, c: usize, pad: usize, slack: usize, align: usize, zero: T) -> Self {
+        let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+        let len = batch * hp * wp * c;
+        let lead = align.div_ceil(std::mem::size_of::<T>());
+        let mut buf: Vec<T> = Vec::with_capacity(len + slack + lead);
+        let start = buf.as_ptr().align_offset(align);
+        assert!(start <= lead, "alignment {align} not reachable");
+        let spare = &mut buf.spare_capacity_mut()[..start + len + slack];
+        let (head, rest) = spare.split_at_mut(start);
+        let (map, tail) = rest.split_at_mut(len);
+        head.iter_mut().chain(tail.iter_mut()).for_each(|v| {
+            v.write(zero);
+        });
+        if pad > 0 {
+            let zero_all = |part: &mut [std::mem::MaybeUninit<T>]| {
+                for v in part {
+                    v.write(zero);
+                }
+            };
+            map.par_chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
+                let y = r % hp;
+                if y < pad || y >= pad + h {
+                    zero_all(row);
+                } else {
+                    let (left, rest) = row.split_at_mut(pad * c);
+                    zero_all(left);
+                    zero_all(&mut rest[w * c..]);
+                }
+            });
+        }
+        Self { buf, start, total: start + len + slack }
+    }
+
+    /// The first value of the map (the `align`-byte boundary).
+    pub(crate) fn ptr(&mut self) -> *mut T {
+        self.buf.as_mut_ptr().wrapping_add(self.start)
+    }
+
+    /// The values (`buf`, and the index of the map's first value in it).
+    ///
+    /// # Safety
+    /// Every interior value (rows `pad..pad + h`, columns `pad..pad + w`, all channels, of every
+    /// image) must have been written through `ptr()`.
+    pub(crate) unsafe fn assume_filled(mut self) -> (Vec<T>, usize) {
+        // SAFETY: the lead-in, border and slack were written in `new`, the interior by the
+        // caller (this function's contract); `total` ≤ the capacity asked for in `new`.
+        unsafe { self.buf.set_len(self.total) };
+        (self.buf, self.start)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -131,5 +199,41 @@ mod tests {
         let back = p.to_nchw(&Device::Cpu).unwrap();
         let d = (back - &t).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert_eq!(d, 0.0);
+    }
+
+    #[test]
+    fn unfilled_zeroes_border_slack_and_lead_in_and_starts_aligned() {
+        let (b, h, w, c, pad, slack) = (2, 3, 4, 5, 1, 7);
+        let mut u = Unfilled::new(b, h, w, c, pad, slack, 64, 0u16);
+        assert_eq!(u.ptr() as usize % 64, 0);
+        let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+        let interior = |img: usize, y: usize, x: usize| ((img * hp + y) * wp + x) * c;
+        for img in 0..b {
+            for y in pad..pad + h {
+                for x in pad..pad + w {
+                    for ch in 0..c {
+                        // SAFETY: inside the map's interior.
+                        unsafe { u.ptr().add(interior(img, y, x) + ch).write(1 + ch as u16) };
+                    }
+                }
+            }
+        }
+        // SAFETY: every interior value was written just above.
+        let (buf, start) = unsafe { u.assume_filled() };
+        assert_eq!(buf.len(), start + b * hp * wp * c + slack);
+        assert!(buf[..start].iter().all(|&v| v == 0), "lead-in");
+        assert!(buf[start + b * hp * wp * c..].iter().all(|&v| v == 0), "slack");
+        let map = &buf[start..];
+        for img in 0..b {
+            for y in 0..hp {
+                for x in 0..wp {
+                    let inside = (pad..pad + h).contains(&y) && (pad..pad + w).contains(&x);
+                    for ch in 0..c {
+                        let want = if inside { 1 + ch as u16 } else { 0 };
+                        assert_eq!(map[interior(img, y, x) + ch], want, "image {img}, pixel ({y}, {x}), channel {ch}");
+                    }
+                }
+            }
+        }
     }
 }
