@@ -4,7 +4,7 @@
 //! rounding of its input map to bf16 is its own column (the total adds it, as the trunk does).
 //!
 //! ```text
-//! RAYON_NUM_THREADS=2 cargo run --release --example conv_layers -- [W H] [iters]
+//! RAYON_NUM_THREADS=2 [CONV_LAYERS_STAT=min] cargo run --release --example conv_layers -- [W H] [iters]
 //! ```
 
 use std::time::Instant;
@@ -12,8 +12,13 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use surgscene::model::kernels::{amx, Bf16Map, ConvWeights, Epilogue, PaddedNhwc};
 
+/// The median, or with `CONV_LAYERS_STAT=min` the minimum: on a shared host whose load moves
+/// medians by ±50 %, the fastest of many runs is the steadier measure of the kernel itself.
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    if std::env::var("CONV_LAYERS_STAT").is_ok_and(|s| s == "min") {
+        return v[0];
+    }
     v[v.len() / 2]
 }
 
@@ -42,7 +47,8 @@ fn main() -> anyhow::Result<()> {
         ("l4 3x3/1", 512, 512, 3, 1, 1, h4 / 8, w4 / 8, 3),
     ];
     let _ = (h2, w2);
-    println!("{w}x{h}, {} threads, median of {iters}", rayon::current_num_threads());
+    let stat = if std::env::var("CONV_LAYERS_STAT").is_ok_and(|s| s == "min") { "min" } else { "median" };
+    println!("{w}x{h}, {} threads, {stat} of {iters}", rayon::current_num_threads());
     println!("{:<12} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "layer", "count", "GFLOP", "f32 ms", "bf16 ms", "f32 GF/s", "bf16 GF/s", "round ms");
     let (mut tot32, mut tot16, mut totg) = (0.0, 0.0, 0.0);
     for (name, cin, cout, k, s, p, ih, iw, count) in layers {

@@ -327,6 +327,11 @@ fn bf16_conv_equals_f32_conv_of_rounded_operands() {
         Case { batch: 1, cin: 32, cout: 64, h: 18, w: 34, k: 1, stride: 2, pad: 0 },
         // Wide input channels (many K chunks).
         Case { batch: 1, cin: 128, cout: 32, h: 6, w: 19, k: 3, stride: 1, pad: 1 },
+        // The crops' last stage, 7×7, batch 3: with out_pad 1 the flat plan (61 positions per
+        // image across row ends, the last segment tied), with out_pad 0/2 the row plan.
+        Case { batch: 3, cin: 32, cout: 32, h: 7, w: 7, k: 3, stride: 1, pad: 1 },
+        // A flat run shorter than one tile (8 positions: 8-row tiles).
+        Case { batch: 2, cin: 16, cout: 16, h: 2, w: 3, k: 3, stride: 1, pad: 1 },
     ];
     check_conv_cases(&cases, round_bf16, 1e-5, true);
 }

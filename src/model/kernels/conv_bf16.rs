@@ -247,32 +247,37 @@ impl ConvWeights {
         let mut rounded = outputs.bf16().then(|| Unfilled::new(batch, oh, ow, cout, out_pad, K_CHUNK, AlignedBf16::ALIGN, 0u16));
         let dst = out.as_mut().map(|u| SendPtr(u.ptr()));
         let dst16 = rounded.as_mut().map(|u| SendPtr16(u.ptr()));
-        self.run_tiles(tiles, xb, ep, (oh, ow, out_pad), dst, dst16);
-        // SAFETY: `run_tiles` wrote every interior value of both maps: every output row (the
-        // tasks cover `0..batch·oh`), every pixel of a row (16-pixel segments, the last one
-        // moved left to end at the row's end), every channel (`cout` is a multiple of 16, which
-        // `enable_bf16` checked, and the tile pairs cover all 16-channel tiles).
-        let out = out.map(|u| {
+        let plan = SegmentPlan::new(self, xb, (oh, ow, out_pad));
+        self.run_tiles(tiles, xb, ep, &plan, dst, dst16);
+        // SAFETY: `run_tiles` wrote every interior value of both maps: the plan's segments cover
+        // every output pixel (`SegmentPlan::new`), and every channel (`cout` is a multiple of 16,
+        // which `enable_bf16` checked, and the tile pairs cover all 16-channel tiles).
+        let mut out = out.map(|u| {
             let (data, start) = unsafe { u.assume_filled() };
             debug_assert_eq!(start, 0, "f32 maps start at their allocation");
             PaddedNhwc { data, batch, h: oh, w: ow, c: cout, pad: out_pad }
         });
-        let rounded = rounded.map(|u| {
+        let mut rounded = rounded.map(|u| {
             let (buf, start) = unsafe { u.assume_filled() };
             let len = buf.len() - start;
             Bf16Map { data: AlignedBf16 { buf, start, len }, batch, h: oh, w: ow, c: cout, pad: out_pad }
         });
+        if plan.flat {
+            // The flat plan wrote junk on the side borders between rows: the next conv reads
+            // them as padding.
+            if let Some(o) = out.as_mut() {
+                zero_side_columns(&mut o.data, (batch, oh, ow, cout, out_pad), 0.0);
+            }
+            if let Some(r) = rounded.as_mut() {
+                zero_side_columns(r.data.as_mut_slice(), (batch, oh, ow, cout, out_pad), 0);
+            }
+        }
         Ok((out, rounded))
     }
 
-    fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, (oh, ow, op): (usize, usize, usize), dst: Option<SendPtr>, dst16: Option<SendPtr16>) {
+    fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, plan: &SegmentPlan, dst: Option<SendPtr>, dst16: Option<SendPtr16>) {
         let (cout, s, k) = (self.cout, self.stride, self.k);
-        let off = x.pad - self.padding;
-        let m_rows = ow.min(M_TILE);
-        let segs_per_row = ow.div_ceil(m_rows);
-        let rows_total = x.batch * oh;
-        let threads = rayon::current_num_threads().max(1);
-        let rows_per_task = rows_total.div_ceil(4 * threads).max(1);
+        let m_rows = plan.rows;
         let n_tiles = cout / N_TILE;
         let k_tiles = tiles.k_tiles(k);
         let chunks = tiles.chunks;
@@ -281,7 +286,6 @@ impl ConvWeights {
         let dy_step = x.wp() * self.cin;
         let xin = x.data.as_ptr() as usize;
         let bias = self.bias.as_deref();
-        let (ohp, owp) = (oh + 2 * op, ow + 2 * op);
 
         let mut cfg = TileConfig::new();
         for t in 0..4 {
@@ -289,23 +293,12 @@ impl ConvWeights {
         }
         cfg.set(4, m_rows, K_CHUNK * 2).set(5, m_rows, K_CHUNK * 2).set(6, K_CHUNK / 2, N_TILE * 4).set(7, K_CHUNK / 2, N_TILE * 4);
 
-        (0..rows_total.div_ceil(rows_per_task)).into_par_iter().for_each(|task| {
-            let r0 = task * rows_per_task;
-            let r1 = (r0 + rows_per_task).min(rows_total);
-            // (bf16 element offset of the segment's first A row at dy = 0, f32 offset of its
-            // first output pixel) for every segment of this task's rows.
-            let segs: Vec<(usize, usize)> = (r0..r1)
-                .flat_map(|r| (0..segs_per_row).map(move |sg| (r, (sg * m_rows).min(ow - m_rows))))
-                .map(|(r, ox0)| {
-                    let (b, oy) = (r / oh, r % oh);
-                    let a = ((b * x.hp() + oy * s + off) * x.wp() + ox0 * s + off) * self.cin;
-                    let o = ((b * ohp + oy + op) * owp + ox0 + op) * cout;
-                    (a, o)
-                })
-                .collect();
+        let threads = rayon::current_num_threads().max(1);
+        plan.tasks(4 * threads).into_par_iter().for_each(|segs| {
             let mut acc = AccTiles([0f32; 4 * M_TILE * N_TILE]);
             // SAFETY: AMX is available (checked in `enable_bf16`, which made `tiles`). A reads
-            // stay inside `x.data`: a run starts at a valid pixel and reads at most
+            // stay inside `x.data`: a run starts at a pixel of the map (an output pixel's window,
+            // or in the flat plan a border pixel between two rows' windows) and reads at most
             // `chunks·32 ≤ k·Cin + 31` values, within the map or its 32-value slack. B reads are
             // within `tiles`. Tile stores go to `acc`.
             unsafe {
@@ -316,8 +309,8 @@ impl ConvWeights {
                     let b1 = b0.add(k_tiles * B_TILE_LEN);
                     for pair in segs.chunks(2) {
                         let two_m = pair.len() == 2;
-                        let a0 = (xin as *const u16).add(pair[0].0);
-                        let a1 = (xin as *const u16).add(pair[pair.len() - 1].0);
+                        let a0 = (xin as *const u16).add(pair[0].a);
+                        let a1 = (xin as *const u16).add(pair[pair.len() - 1].a);
                         amx::zero_accumulators();
                         for dy in 0..k {
                             for j in 0..chunks {
@@ -327,13 +320,14 @@ impl ConvWeights {
                             }
                         }
                         amx::store_accumulators(acc.0.as_mut_ptr());
-                        for (si, &(_, o)) in pair.iter().enumerate() {
+                        for (si, &Segment { o, .. }) in pair.iter().enumerate() {
                             for q in 0..if two_n { 2 } else { 1 } {
                                 let n0 = (nt + q) * N_TILE;
                                 let len = (m_rows - 1) * cout + N_TILE;
-                                // SAFETY: this task owns every pixel of its rows, in both
-                                // output maps (same layout); the slices cover pixels o.. of
-                                // this segment only.
+                                // SAFETY: this task owns the pixels of its segments, in both
+                                // output maps (same layout): a segment that overlaps another
+                                // is in the same task (`SegmentPlan::tasks`); the slices cover
+                                // pixels o.. of this segment only.
                                 let d = dst.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len));
                                 let d16 = dst16.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len));
                                 let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
@@ -347,6 +341,107 @@ impl ConvWeights {
             }
         });
     }
+}
+
+/// A run of `SegmentPlan::rows` output pixels computed as one A tile: where its A rows start
+/// (bf16 elements, kernel row 0) and its first output value.
+#[derive(Clone, Copy, Debug)]
+struct Segment {
+    a: usize,
+    o: usize,
+    /// Moved back to end at its run's end, so it recomputes some pixels of the segment before
+    /// it: the two must be written by the same task.
+    tied: bool,
+}
+
+/// How a conv's output pixels are cut into A tiles.
+///
+/// - **Row plan** (any stride): per output row, segments of `min(ow, 16)` pixels, the last one
+///   moved back to end at the row's end. On narrow maps most of a tile is wasted: 20 pixels
+///   take two 16-row tiles, a 7-pixel row one 7-row tile.
+/// - **Flat plan** (stride 1, input and output borders equal): the input and output padded
+///   grids then have the same width, and the window of output pixel `q` (flat padded index)
+///   starts at input pixel `q − δ` for one constant `δ`, so consecutive flat positions are
+///   consecutive A rows *across* row ends, as in the f32 implicit conv. One run per image from
+///   its first to its last interior pixel, cut into 16-pixel segments; the side-border pixels
+///   in between get junk, zeroed afterwards (`zero_side_columns`). The 20-pixel rows of
+///   640×512's last stage then cost 22/32 of the row plan's tiles.
+struct SegmentPlan {
+    segments: Vec<Segment>,
+    rows: usize,
+    flat: bool,
+}
+
+impl SegmentPlan {
+    fn new(conv: &ConvWeights, x: &Bf16Map, (oh, ow, op): (usize, usize, usize)) -> Self {
+        let (cin, cout, s) = (conv.cin, conv.cout, conv.stride);
+        let off = x.pad - conv.padding;
+        let (ohp, owp) = (oh + 2 * op, ow + 2 * op);
+        let (in_image, out_image) = (x.hp() * x.wp() * cin, ohp * owp * cout);
+        let mut segments = Vec::new();
+        // Segments of `rows` pixels over `len` consecutive positions from `first`, the last one
+        // moved back; `at(q)` gives (A offset, output offset) of position q.
+        let mut cut = |first: usize, len: usize, rows: usize, at: &dyn Fn(usize) -> (usize, usize)| {
+            let n = len.div_ceil(rows);
+            for i in 0..n {
+                let q = (first + i * rows).min(first + len - rows);
+                let (a, o) = at(q);
+                segments.push(Segment { a, o, tied: i > 0 && q < first + i * rows });
+            }
+        };
+        let flat = s == 1 && x.pad == op && x.wp() == owp;
+        if flat {
+            // Flat padded positions of image b: output q ↔ input window start q − δ.
+            let delta = (op - off) * (owp + 1);
+            let first = op * owp + op;
+            let len = (op + oh - 1) * owp + op + ow - first;
+            let rows = len.min(M_TILE);
+            for b in 0..x.batch {
+                cut(first, len, rows, &|q| (b * in_image + (q - delta) * cin, b * out_image + q * cout));
+            }
+            Self { segments, rows, flat }
+        } else {
+            let rows = ow.min(M_TILE);
+            for b in 0..x.batch {
+                for oy in 0..oh {
+                    cut(0, ow, rows, &|ox| {
+                        let a = b * in_image + ((oy * s + off) * x.wp() + ox * s + off) * cin;
+                        (a, b * out_image + ((oy + op) * owp + ox + op) * cout)
+                    });
+                }
+            }
+            Self { segments, rows, flat }
+        }
+    }
+
+    /// About `n` tasks of consecutive segments (an even number each, so pairs stay within a
+    /// task), never separating a tied segment from the one before it.
+    fn tasks(&self, n: usize) -> Vec<&[Segment]> {
+        let per = self.segments.len().div_ceil(n.max(1)).next_multiple_of(2).max(2);
+        let mut out = Vec::with_capacity(n + 1);
+        let mut rest = &self.segments[..];
+        while !rest.is_empty() {
+            let mut take = per.min(rest.len());
+            while take < rest.len() && rest[take].tied {
+                take += 1;
+            }
+            let (task, tail) = rest.split_at(take);
+            out.push(task);
+            rest = tail;
+        }
+        out
+    }
+}
+
+/// Zero the side-border pixels (columns `< pad` and `≥ pad + w`) of every interior row.
+fn zero_side_columns<T: Copy + Send + Sync>(data: &mut [T], (batch, h, w, c, pad): (usize, usize, usize, usize, usize), zero: T) {
+    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+    data[..batch * hp * wp * c].par_chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
+        if (pad..pad + h).contains(&(r % hp)) {
+            row[..pad * c].fill(zero);
+            row[(pad + w) * c..].fill(zero);
+        }
+    });
 }
 
 /// [`SendPtr`] for the rounded output map.
@@ -395,6 +490,47 @@ simd_fn! {
                 for (r, v) in d16[i * stride..i * stride + N_TILE].iter_mut().zip(&v) {
                     r.write(f32_to_bf16(*v));
                 }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor};
+
+    use super::*;
+
+    /// Every interior output value of every image is in some segment, the flat plan is taken
+    /// exactly where the grids line up, and no task separates a tied segment from the one
+    /// before it.
+    #[test]
+    fn segment_plans_cover_every_output_pixel_and_keep_overlaps_in_one_task() {
+        for (batch, h, w, stride, in_pad, out_pad) in [(3, 7, 7, 1, 1, 1), (2, 20, 16, 1, 1, 1), (1, 9, 37, 1, 1, 0), (2, 17, 35, 2, 1, 1), (2, 2, 3, 1, 1, 1)] {
+            let wt = Tensor::zeros((16, 16, 3, 3), candle_core::DType::F32, &Device::Cpu).unwrap();
+            let conv = ConvWeights::from_oihw(&wt, None, stride, 1).unwrap();
+            let x = Bf16Map::zeros(batch, h, w, 16, in_pad);
+            let (oh, ow) = conv.out_size(h, w).unwrap();
+            let plan = SegmentPlan::new(&conv, &x, (oh, ow, out_pad));
+            assert_eq!(plan.flat, stride == 1 && in_pad == out_pad, "{batch}×{h}×{w} stride {stride}");
+            let (ohp, owp) = (oh + 2 * out_pad, ow + 2 * out_pad);
+            let mut covered = vec![false; batch * ohp * owp];
+            for sgm in &plan.segments {
+                for i in 0..plan.rows {
+                    covered[sgm.o / 16 + i] = true;
+                }
+            }
+            for b in 0..batch {
+                for y in 0..oh {
+                    for xx in 0..ow {
+                        assert!(covered[(b * ohp + y + out_pad) * owp + xx + out_pad], "pixel ({b}, {y}, {xx}) of {h}×{w} not computed");
+                    }
+                }
+            }
+            for n in [1, 2, 3, 8] {
+                let tasks = plan.tasks(n);
+                assert_eq!(tasks.iter().map(|t| t.len()).sum::<usize>(), plan.segments.len());
+                assert!(tasks.iter().all(|t| !t[0].tied), "a task starts with a tied segment ({h}×{w}, {n} tasks)");
             }
         }
     }
