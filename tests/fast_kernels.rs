@@ -194,6 +194,10 @@ fn depthwise_matches_the_candle_cbs_kernel() {
         let resp = PaddedNhwc::from_nchw(&res, 1).unwrap();
         let got = dw.forward(&PaddedNhwc::from_nchw(&x, 1).unwrap(), Epilogue { residual: Some(&resp), relu: true }, 1).unwrap();
         assert_eq!(border_max(&got), 0.0, "depthwise border");
+        // Rounded in the same pass: the same f32 output and its exact bf16 rounding.
+        let (same, rounded) = dw.forward_and_round(&PaddedNhwc::from_nchw(&x, 1).unwrap(), Epilogue { residual: Some(&resp), relu: true }, 1).unwrap();
+        assert_eq!(same.data, got.data);
+        assert!(rounded.values() == Bf16Map::from_f32(&got).values(), "depthwise {b}×{c}×{h}×{w}: rounded copy differs");
         let want = (base + &res).unwrap().relu().unwrap();
         let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
         assert!(d <= TOL, "depthwise {b}×{c}×{h}×{w}: {d}");

@@ -57,6 +57,7 @@ impl AlignedBf16 {
     fn zeros(len: usize) -> Self {
         let total = len + Self::ALIGN_ELEMS;
         let mut buf: Vec<u16> = Vec::with_capacity(total);
+        super::nhwc::advise_huge_pages(&mut buf, total);
         buf.spare_capacity_mut()[..total].par_chunks_mut(1 << 15).for_each(|chunk| {
             for v in chunk {
                 v.write(0);
@@ -106,7 +107,7 @@ impl Bf16Map {
     }
 
     /// All zero (border, interior and slack).
-    fn zeros(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
+    pub(super) fn zeros(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
         let len = batch * (h + 2 * pad) * (w + 2 * pad) * c;
         Self { data: AlignedBf16::zeros(len + K_CHUNK), batch, h, w, c, pad }
     }
@@ -114,6 +115,12 @@ impl Bf16Map {
     /// The rounded values in the f32 map's layout (border included), then the zero slack.
     pub fn values(&self) -> &[u16] {
         self.data.as_slice()
+    }
+
+    /// The map's values (without the slack), for a kernel that writes them in place.
+    pub(super) fn map_values_mut(&mut self) -> &mut [u16] {
+        let len = self.batch * self.hp() * self.wp() * self.c;
+        &mut self.data.as_mut_slice()[..len]
     }
 
     /// (batch, h, w, channels, border): the geometry of the f32 map it stands for.
@@ -159,7 +166,8 @@ impl Bf16Outputs {
 }
 
 simd_fn! {
-    fn round_to_bf16(dst: &mut [u16], src: &[f32]) {
+    /// `dst[i] = bf16(src[i])`, round to nearest even.
+    pub(super) fn round_to_bf16(dst: &mut [u16], src: &[f32]) {
         for (d, s) in dst.iter_mut().zip(src) {
             *d = f32_to_bf16(*s);
         }

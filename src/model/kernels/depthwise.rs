@@ -5,6 +5,7 @@
 use candle_core::{bail, Result, Tensor};
 use rayon::prelude::*;
 
+use super::conv_bf16::{round_to_bf16, Bf16Map};
 use super::epilogue::Epilogue;
 use super::nhwc::PaddedNhwc;
 use super::simd::simd_fn;
@@ -35,6 +36,18 @@ impl DepthwiseWeights {
     /// `act(depthwise(x) + bias + residual)`; `x` needs a border of at least 1 (zero, so the
     /// border acts as the zero padding).
     pub fn forward(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
+        Ok(self.forward_maybe_rounded(x, ep, out_pad, false)?.0)
+    }
+
+    /// [`forward`](Self::forward), and the output rounded to bf16 row by row while the row is
+    /// still in cache (equal to `Bf16Map::from_f32` of it, without that second pass over the
+    /// map): the input of the next bf16 conv.
+    pub fn forward_and_round(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<(PaddedNhwc, Bf16Map)> {
+        let (out, rounded) = self.forward_maybe_rounded(x, ep, out_pad, true)?;
+        Ok((out, rounded.expect("rounding asked for")))
+    }
+
+    fn forward_maybe_rounded(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize, round: bool) -> Result<(PaddedNhwc, Option<Bf16Map>)> {
         if x.c != self.c || x.pad < 1 {
             bail!("fast depthwise: input has {} channels and border {}, need {} and ≥ 1", x.c, x.pad, self.c);
         }
@@ -46,7 +59,13 @@ impl DepthwiseWeights {
         }
         let (c, h, w, ohp) = (self.c, x.h, x.w, out.hp());
         let row_len = out.wp() * c;
-        out.data.par_chunks_mut(row_len).enumerate().for_each(|(r, row)| {
+        let mut rounded = round.then(|| Bf16Map::zeros(x.batch, x.h, x.w, x.c, out_pad));
+        let mut rows16: Vec<Option<&mut [u16]>> = match rounded.as_mut() {
+            Some(r) => r.map_values_mut().chunks_mut(row_len).map(Some).collect(),
+            None => Vec::new(),
+        };
+        rows16.resize_with(out.data.len() / row_len, || None);
+        out.data.par_chunks_mut(row_len).zip(rows16.into_par_iter()).enumerate().for_each(|(r, (row, row16))| {
             let (b, y) = (r / ohp, r % ohp);
             if y < out_pad || y >= out_pad + h {
                 return;
@@ -59,8 +78,11 @@ impl DepthwiseWeights {
                 &rm.data[o..o + w * c]
             });
             depthwise_row(dst, &x.data, src, &self.taps, &self.bias, res, ep.relu, c);
+            if let Some(row16) = row16 {
+                round_to_bf16(&mut row16[out_pad * c..(out_pad + w) * c], dst);
+            }
         });
-        Ok(out)
+        Ok((out, rounded))
     }
 }
 

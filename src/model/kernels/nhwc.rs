@@ -23,6 +23,7 @@ impl PaddedNhwc {
     pub fn zeros(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
         let len = batch * (h + 2 * pad) * (w + 2 * pad) * c;
         let mut data: Vec<f32> = Vec::with_capacity(len);
+        advise_huge_pages(&mut data, len);
         data.spare_capacity_mut()[..len].par_chunks_mut(1 << 15).for_each(|chunk| {
             for v in chunk {
                 v.write(0.0);
@@ -113,6 +114,32 @@ impl PaddedNhwc {
     }
 }
 
+/// Ask Linux for transparent huge pages under a fresh multi-MB activation buffer (THP in its
+/// `madvise` mode, as here). Each map is a new mapping every frame (glibc serves blocks over its
+/// mmap threshold that way, and the server fixes the threshold at 1 MiB, `server::alloc`), so
+/// with 4 KiB pages its first touch costs one fault per page: ≈ 20 % of the paper crop
+/// variant's bf16 time in page-fault handling (`perf`, docs/PERFORMANCE.md log entry 22).
+/// A 2 MiB page takes one. A hint only: nothing changes where the kernel declines.
+pub(crate) fn advise_huge_pages<T>(buf: &mut Vec<T>, len: usize) {
+    const MIN_BYTES: usize = 4 << 20;
+    let bytes = len * std::mem::size_of::<T>();
+    if bytes < MIN_BYTES || buf.capacity() < len {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        const PAGE: usize = 4096;
+        let start = buf.as_mut_ptr() as usize;
+        let aligned = start.next_multiple_of(PAGE);
+        let end = (start + bytes) & !(PAGE - 1);
+        if end > aligned {
+            // SAFETY: the range lies inside this Vec's allocation, page-aligned; MADV_HUGEPAGE
+            // only changes how the kernel backs it, never its contents.
+            unsafe { libc::madvise(aligned as *mut libc::c_void, end - aligned, libc::MADV_HUGEPAGE) };
+        }
+    }
+}
+
 /// A padded NHWC buffer whose border (and `slack` values after it, and any lead-in before an
 /// aligned start) is zero and whose interior is not written yet: for a kernel that writes every
 /// interior value anyway, zero-filling it first is one more pass over a map that does not fit
@@ -135,6 +162,7 @@ impl<T: Copy + Send + Sync> Unfilled<T> {
         let len = batch * hp * wp * c;
         let lead = align.div_ceil(std::mem::size_of::<T>());
         let mut buf: Vec<T> = Vec::with_capacity(len + slack + lead);
+        advise_huge_pages(&mut buf, len + slack + lead);
         let start = buf.as_ptr().align_offset(align);
         assert!(start <= lead, "alignment {align} not reachable");
         let spare = &mut buf.spare_capacity_mut()[..start + len + slack];
