@@ -22,6 +22,7 @@ use candle_core::{bail, Result};
 use rayon::prelude::*;
 
 use super::amx::{self, f32_to_bf16, TileConfig};
+use super::buffers::{BF16_MAPS, F32_MAPS};
 use super::conv::{ConvWeights, SendPtr};
 use super::epilogue::Epilogue;
 use super::nhwc::{PaddedNhwc, Unfilled};
@@ -48,6 +49,13 @@ struct AlignedBf16 {
     len: usize,
 }
 
+/// Back to the pool (`buffers`).
+impl Drop for AlignedBf16 {
+    fn drop(&mut self) {
+        BF16_MAPS.give(std::mem::take(&mut self.buf));
+    }
+}
+
 impl AlignedBf16 {
     const ALIGN: usize = 64;
     const ALIGN_ELEMS: usize = Self::ALIGN / std::mem::size_of::<u16>();
@@ -56,8 +64,7 @@ impl AlignedBf16 {
     /// see `PaddedNhwc::zeros`).
     fn zeros(len: usize) -> Self {
         let total = len + Self::ALIGN_ELEMS;
-        let mut buf: Vec<u16> = Vec::with_capacity(total);
-        super::nhwc::advise_huge_pages(&mut buf, total);
+        let mut buf = BF16_MAPS.take(total);
         buf.spare_capacity_mut()[..total].par_chunks_mut(1 << 15).for_each(|chunk| {
             for v in chunk {
                 v.write(0);
@@ -251,8 +258,8 @@ impl ConvWeights {
         let (oh, ow) = self.check_output(batch, h, w, c, pad, ep, out_pad)?;
         let cout = self.cout;
         // Only the borders are zeroed: the tiles write every interior value (next comment).
-        let mut out = outputs.f32().then(|| Unfilled::new(batch, oh, ow, cout, out_pad, 0, std::mem::align_of::<f32>(), 0f32));
-        let mut rounded = outputs.bf16().then(|| Unfilled::new(batch, oh, ow, cout, out_pad, K_CHUNK, AlignedBf16::ALIGN, 0u16));
+        let mut out = outputs.f32().then(|| Unfilled::new(&F32_MAPS, batch, oh, ow, cout, out_pad, 0, std::mem::align_of::<f32>(), 0f32));
+        let mut rounded = outputs.bf16().then(|| Unfilled::new(&BF16_MAPS, batch, oh, ow, cout, out_pad, K_CHUNK, AlignedBf16::ALIGN, 0u16));
         let dst = out.as_mut().map(|u| SendPtr(u.ptr()));
         let dst16 = rounded.as_mut().map(|u| SendPtr16(u.ptr()));
         let plan = SegmentPlan::new(self, xb, (oh, ow, out_pad));

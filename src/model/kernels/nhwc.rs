@@ -4,6 +4,8 @@
 //! stage's padded layout, so nothing is copied between stages.
 
 use candle_core::{Device, Result, Tensor};
+
+use super::buffers::{BufferPool, F32_MAPS};
 use rayon::prelude::*;
 
 #[derive(Clone, Debug)]
@@ -17,13 +19,19 @@ pub struct PaddedNhwc {
     pub pad: usize,
 }
 
+/// Back to the pool: the next map of this size is already mapped (`buffers`).
+impl Drop for PaddedNhwc {
+    fn drop(&mut self) {
+        F32_MAPS.give(std::mem::take(&mut self.data));
+    }
+}
+
 impl PaddedNhwc {
     /// Zero-filled on all threads: `vec![0.0; n]` memsets recycled heap memory on one thread,
     /// which for a multi-MB map cost as much as the conv that fills it (perf, issue #8).
     pub fn zeros(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
         let len = batch * (h + 2 * pad) * (w + 2 * pad) * c;
-        let mut data: Vec<f32> = Vec::with_capacity(len);
-        advise_huge_pages(&mut data, len);
+        let mut data = F32_MAPS.take(len);
         data.spare_capacity_mut()[..len].par_chunks_mut(1 << 15).for_each(|chunk| {
             for v in chunk {
                 v.write(0.0);
@@ -157,12 +165,11 @@ impl<T: Copy + Send + Sync> Unfilled<T> {
     /// `batch` images of `(h + 2·pad) × (w + 2·pad) × c` values starting on an `align`-byte
     /// boundary, then `slack` values.
     #[allow(clippy::too_many_arguments)]
-    pub(crate) fn new(batch: usize, h: usize, w: usize, c: usize, pad: usize, slack: usize, align: usize, zero: T) -> Self {
+    pub(crate) fn new(pool: &BufferPool<T>, batch: usize, h: usize, w: usize, c: usize, pad: usize, slack: usize, align: usize, zero: T) -> Self {
         let (hp, wp) = (h + 2 * pad, w + 2 * pad);
         let len = batch * hp * wp * c;
         let lead = align.div_ceil(std::mem::size_of::<T>());
-        let mut buf: Vec<T> = Vec::with_capacity(len + slack + lead);
-        advise_huge_pages(&mut buf, len + slack + lead);
+        let mut buf = pool.take(len + slack + lead);
         let start = buf.as_ptr().align_offset(align);
         assert!(start <= lead, "alignment {align} not reachable");
         let spare = &mut buf.spare_capacity_mut()[..start + len + slack];
@@ -232,7 +239,7 @@ mod tests {
     #[test]
     fn unfilled_zeroes_border_slack_and_lead_in_and_starts_aligned() {
         let (b, h, w, c, pad, slack) = (2, 3, 4, 5, 1, 7);
-        let mut u = Unfilled::new(b, h, w, c, pad, slack, 64, 0u16);
+        let mut u = Unfilled::new(&super::super::buffers::BF16_MAPS, b, h, w, c, pad, slack, 64, 0u16);
         assert_eq!(u.ptr() as usize % 64, 0);
         let (hp, wp) = (h + 2 * pad, w + 2 * pad);
         let interior = |img: usize, y: usize, x: usize| ((img * hp + y) * wp + x) * c;
