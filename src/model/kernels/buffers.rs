@@ -5,7 +5,7 @@
 //! and zero every page of it before our kernel writes it again. On the paper crop variant
 //! (six 226×226×64 maps, 78 MB each) that was a fifth of the bf16 extractor's time in page
 //! faults, and with huge pages a third in the kernel's page clearing (`perf`, docs/PERFORMANCE.md
-//! log entry 22). A buffer that comes back from the pool is already mapped; `Unfilled` zeroes
+//! log entry 23). A buffer that comes back from the pool is already mapped; `Unfilled` zeroes
 //! only the borders the conv does not write.
 //!
 //! Bounded: at most `MAX_POOLED` buffers per element type are kept (the largest first when

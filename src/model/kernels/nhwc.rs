@@ -122,12 +122,11 @@ impl PaddedNhwc {
     }
 }
 
-/// Ask Linux for transparent huge pages under a fresh multi-MB activation buffer (THP in its
-/// `madvise` mode, as here). Each map is a new mapping every frame (glibc serves blocks over its
-/// mmap threshold that way, and the server fixes the threshold at 1 MiB, `server::alloc`), so
-/// with 4 KiB pages its first touch costs one fault per page: ≈ 20 % of the paper crop
-/// variant's bf16 time in page-fault handling (`perf`, docs/PERFORMANCE.md log entry 22).
-/// A 2 MiB page takes one. A hint only: nothing changes where the kernel declines.
+/// Ask Linux for transparent huge pages under a new multi-MB activation buffer (THP in its
+/// `madvise` mode, as here): the first touch of a fresh mapping then faults once per 2 MiB
+/// instead of once per 4 KiB. Most maps now come from the pool (`buffers`) already mapped; this
+/// serves the first frame and sizes the pool has not seen. A hint only: nothing changes where
+/// the kernel declines (docs/PERFORMANCE.md log entry 23).
 pub(crate) fn advise_huge_pages<T>(buf: &mut Vec<T>, len: usize) {
     const MIN_BYTES: usize = 4 << 20;
     let bytes = len * std::mem::size_of::<T>();
