@@ -16,8 +16,7 @@ use surgscene::server::ServerConfig;
 
 /// Binary PPM (P6) of the pixels of an encoded image.
 fn ppm_of(encoded: &[u8]) -> Vec<u8> {
-    let rgb = image::load_from_memory(encoded).unwrap().to_rgb8();
-    [format!("P6\n{} {}\n255\n", rgb.width(), rgb.height()).as_bytes(), rgb.as_raw()].concat()
+    surgscene::bench::input::encode_ppm(&image::load_from_memory(encoded).unwrap().to_rgb8())
 }
 
 fn form(image: Vec<u8>, boxes: &Value) -> Form {

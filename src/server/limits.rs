@@ -211,8 +211,7 @@ mod tests {
     }
 
     fn ppm(w: u32, h: u32) -> Vec<u8> {
-        let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, (x * y) as u8]));
-        [format!("P6\n{w} {h}\n255\n").as_bytes(), img.as_raw()].concat()
+        crate::bench::input::encode_ppm(&image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, (x * y) as u8])))
     }
 
     #[test]

@@ -41,15 +41,23 @@ const MAX_TILE_ROWS: usize = 256;
 /// Below this many input channels the implicit path's K = 3·Cin is too short for the GEMM.
 const MIN_IMPLICIT_CIN: usize = 16;
 
-/// A raw pointer that may cross into rayon tasks; each task writes a disjoint set of pixels.
-#[derive(Clone, Copy)]
-pub(super) struct SendPtr(pub(super) *mut f32);
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
+/// A raw pointer into an output map that may cross into rayon tasks; each task writes a
+/// disjoint set of pixels.
+pub(super) struct SendPtr<T = f32>(pub(super) *mut T);
+unsafe impl<T> Send for SendPtr<T> {}
+unsafe impl<T> Sync for SendPtr<T> {}
 
-impl SendPtr {
+impl<T> Clone for SendPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for SendPtr<T> {}
+
+impl<T> SendPtr<T> {
     /// A method (not field access) so closures capture the whole `Send` wrapper.
-    pub(super) fn at(self, offset: usize) -> *mut f32 {
+    pub(super) fn at(self, offset: usize) -> *mut T {
         self.0.wrapping_add(offset)
     }
 }

@@ -261,7 +261,7 @@ impl ConvWeights {
         let mut out = outputs.f32().then(|| Unfilled::new(&F32_MAPS, batch, oh, ow, cout, out_pad, 0, std::mem::align_of::<f32>(), 0f32));
         let mut rounded = outputs.bf16().then(|| Unfilled::new(&BF16_MAPS, batch, oh, ow, cout, out_pad, K_CHUNK, AlignedBf16::ALIGN, 0u16));
         let dst = out.as_mut().map(|u| SendPtr(u.ptr()));
-        let dst16 = rounded.as_mut().map(|u| SendPtr16(u.ptr()));
+        let dst16 = rounded.as_mut().map(|u| SendPtr(u.ptr()));
         let plan = SegmentPlan::new(self, xb, (oh, ow, out_pad));
         self.run_tiles(tiles, xb, ep, &plan, dst, dst16);
         // SAFETY: `run_tiles` wrote every interior value of both maps: the plan's segments cover
@@ -290,7 +290,7 @@ impl ConvWeights {
         Ok((out, rounded))
     }
 
-    fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, plan: &SegmentPlan, dst: Option<SendPtr>, dst16: Option<SendPtr16>) {
+    fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, plan: &SegmentPlan, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
         let (cout, s, k) = (self.cout, self.stride, self.k);
         let m_rows = plan.rows;
         let n_tiles = cout / N_TILE;
@@ -457,18 +457,6 @@ fn zero_side_columns<T: Copy + Send + Sync>(data: &mut [T], (batch, h, w, c, pad
             row[(pad + w) * c..].fill(zero);
         }
     });
-}
-
-/// [`SendPtr`] for the rounded output map.
-#[derive(Clone, Copy)]
-struct SendPtr16(*mut u16);
-unsafe impl Send for SendPtr16 {}
-unsafe impl Sync for SendPtr16 {}
-
-impl SendPtr16 {
-    fn at(self, offset: usize) -> *mut u16 {
-        self.0.wrapping_add(offset)
-    }
 }
 
 simd_fn! {
