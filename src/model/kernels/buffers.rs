@@ -8,8 +8,12 @@
 //! log entry 23). A buffer that comes back from the pool is already mapped; `Unfilled` zeroes
 //! only the borders the conv does not write.
 //!
-//! Bounded: at most `MAX_POOLED` buffers per element type are kept (the largest first when
-//! full), so what stays resident between frames is about one frame's working set.
+//! Bounded: at most `MAX_POOLED` buffers per element type are kept (the largest dropped first
+//! when full). What stays resident between frames is about one frame's working set: on the
+//! paper crop variant with 6 crops in bf16, peak RSS 766 → 782 MiB, RSS after a frame 351 →
+//! 782 MiB (`bench model --variant crop --boxes 6 --dtype bf16`); the default model's maps are
+//! ≤ 1.4 MB. Plain best fit: reserving large buffers for large maps used more memory (log
+//! entry 23).
 
 use std::sync::Mutex;
 
