@@ -448,10 +448,11 @@ impl SegmentPlan {
     }
 }
 
-/// Zero the side-border pixels (columns `< pad` and `≥ pad + w`) of every interior row.
-fn zero_side_columns<T: Copy + Send + Sync>(data: &mut [T], (batch, h, w, c, pad): (usize, usize, usize, usize, usize), zero: T) {
+/// Zero the side-border pixels (columns `< pad` and `≥ pad + w`) of every interior row (on one
+/// thread: a sliver of the map).
+fn zero_side_columns<T: Copy>(data: &mut [T], (batch, h, w, c, pad): (usize, usize, usize, usize, usize), zero: T) {
     let (hp, wp) = (h + 2 * pad, w + 2 * pad);
-    data[..batch * hp * wp * c].par_chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
+    data[..batch * hp * wp * c].chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
         if (pad..pad + h).contains(&(r % hp)) {
             row[..pad * c].fill(zero);
             row[(pad + w) * c..].fill(zero);

@@ -160,7 +160,7 @@ pub(crate) struct Unfilled<T> {
     total: usize,
 }
 
-impl<T: Copy + Send + Sync> Unfilled<T> {
+impl<T: Copy> Unfilled<T> {
     /// `batch` images of `(h + 2·pad) × (w + 2·pad) × c` values starting on an `align`-byte
     /// boundary, then `slack` values.
     #[allow(clippy::too_many_arguments)]
@@ -183,7 +183,9 @@ impl<T: Copy + Send + Sync> Unfilled<T> {
                     v.write(zero);
                 }
             };
-            map.par_chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
+            // On one thread: the border is a sliver of the map, and a parallel pass would wake the
+            // other thread for every conv.
+            map.chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
                 let y = r % hp;
                 if y < pad || y >= pad + h {
                     zero_all(row);
