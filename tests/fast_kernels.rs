@@ -209,9 +209,14 @@ fn pools_match_candle() {
     for (b, c, h, w) in [(2, 8, 9, 11), (1, 16, 8, 10), (1, 3, 5, 4)] {
         let x = rand(&[b, c, h, w]).relu().unwrap();
         let p = PaddedNhwc::from_nchw(&x, 1).unwrap();
-        let got = pool::max_pool_3x3_s2(&p, 1).unwrap().to_nchw(&cpu()).unwrap();
+        let pooled = pool::max_pool_3x3_s2(&p, 1).unwrap();
+        let got = pooled.to_nchw(&cpu()).unwrap();
         let want = x.pad_with_zeros(2, 1, 1).unwrap().pad_with_zeros(3, 1, 1).unwrap().max_pool2d_with_stride(3, 2).unwrap();
         assert_eq!(rel_diff(&got, &want), 0.0, "max-pool {b}×{c}×{h}×{w}");
+        // Rounded in the same pass: the same f32 output and its exact bf16 rounding.
+        let (same, rounded) = pool::max_pool_3x3_s2_and_round(&p, 1).unwrap();
+        assert_eq!(same.data, pooled.data);
+        assert!(rounded.values() == Bf16Map::from_f32(&pooled).values(), "max-pool {b}×{c}×{h}×{w}: rounded copy differs");
         let got = pool::global_avg_pool(&p, &cpu()).unwrap();
         let want = x.mean((2, 3)).unwrap();
         assert!(rel_diff(&got, &want) <= 1e-6, "avg-pool {b}×{c}×{h}×{w}");

@@ -226,7 +226,12 @@ impl FastResNet18 {
             // The stem's own output feeds only the max-pool (f32).
             Stem::ImageNet => {
                 let y = self.stem.forward(&x, stem_ep, 1, output)?.into_f32()?;
-                Act::from_f32(pool::max_pool_3x3_s2(&y, 1)?, first_wants)?
+                if first_wants.bf16 {
+                    let (f32, bf16) = pool::max_pool_3x3_s2_and_round(&y, 1)?;
+                    Act { f32: Some(f32), bf16: Some(bf16) }
+                } else {
+                    Act::from_f32(pool::max_pool_3x3_s2(&y, 1)?, first_wants)?
+                }
             }
             Stem::Cifar => self.stem.forward(&x, stem_ep, 1, first_wants)?,
         };

@@ -144,6 +144,18 @@ impl Bf16Map {
     }
 }
 
+/// The rows of `map` (`row_len` values each) to zip with the `n` rows of the f32 map it
+/// rounds, or `n` × `None` without one: for the passes that round while they write (depthwise,
+/// max-pool).
+pub(super) fn bf16_rows(map: Option<&mut Bf16Map>, row_len: usize, n: usize) -> Vec<Option<&mut [u16]>> {
+    let mut rows: Vec<Option<&mut [u16]>> = match map {
+        Some(m) => m.map_values_mut().chunks_mut(row_len).map(Some).collect(),
+        None => Vec::new(),
+    };
+    rows.resize_with(n, || None);
+    rows
+}
+
 /// Which maps a bf16 conv writes: the f32 output, its bf16 rounding (the next bf16 conv's
 /// input, written from the same registers instead of by a second pass over the map), or both
 /// (a block's output is also the next block's f32 residual).

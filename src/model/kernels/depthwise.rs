@@ -5,7 +5,7 @@
 use candle_core::{bail, Result, Tensor};
 use rayon::prelude::*;
 
-use super::conv_bf16::{round_to_bf16, Bf16Map};
+use super::conv_bf16::{bf16_rows, round_to_bf16, Bf16Map};
 use super::epilogue::Epilogue;
 use super::nhwc::PaddedNhwc;
 use super::simd::simd_fn;
@@ -60,11 +60,7 @@ impl DepthwiseWeights {
         let (c, h, w, ohp) = (self.c, x.h, x.w, out.hp());
         let row_len = out.wp() * c;
         let mut rounded = round.then(|| Bf16Map::zeros(x.batch, x.h, x.w, x.c, out_pad));
-        let mut rows16: Vec<Option<&mut [u16]>> = match rounded.as_mut() {
-            Some(r) => r.map_values_mut().chunks_mut(row_len).map(Some).collect(),
-            None => Vec::new(),
-        };
-        rows16.resize_with(out.data.len() / row_len, || None);
+        let rows16 = bf16_rows(rounded.as_mut(), row_len, out.data.len() / row_len);
         out.data.par_chunks_mut(row_len).zip(rows16.into_par_iter()).enumerate().for_each(|(r, (row, row16))| {
             let (b, y) = (r / ohp, r % ohp);
             if y < out_pad || y >= out_pad + h {
