@@ -38,7 +38,7 @@ impl FastUnit {
                 let (f32, bf16) = self.conv.forward_bf16_to(xb, ep, out_pad, Bf16Outputs::new(want.f32, want.bf16))?;
                 Ok(Act { f32, bf16 })
             }
-            (None, None) => Act::from_f32(self.conv.forward(x.f32()?, ep, out_pad)?, want),
+            (None, None) => Ok(Act::from_f32(self.conv.forward(x.f32()?, ep, out_pad)?, want)),
             (Some(dw), _) => {
                 let y = match xb {
                     Some(xb) => self.conv.forward_bf16(xb, Epilogue::default(), 1)?,
@@ -48,7 +48,7 @@ impl FastUnit {
                     let (f32, bf16) = dw.forward_and_round(&y, ep, out_pad)?;
                     Ok(Act { f32: Some(f32), bf16: Some(bf16) })
                 } else {
-                    Act::from_f32(dw.forward(&y, ep, out_pad)?, want)
+                    Ok(Act::from_f32(dw.forward(&y, ep, out_pad)?, want))
                 }
             }
         }
@@ -89,9 +89,9 @@ struct Want {
 impl Act {
     /// An f32 result (the input, the max-pool's output, an f32 conv's or CBS unit's), rounded
     /// to bf16 where wanted.
-    fn from_f32(y: PaddedNhwc, want: Want) -> Result<Self> {
+    fn from_f32(y: PaddedNhwc, want: Want) -> Self {
         let bf16 = want.bf16.then(|| Bf16Map::from_f32(&y));
-        Ok(Self { f32: Some(y), bf16 })
+        Self { f32: Some(y), bf16 }
     }
 
     fn f32(&self) -> Result<&PaddedNhwc> {
@@ -218,7 +218,7 @@ impl FastResNet18 {
     /// reads it in f32 (`Act`).
     pub fn trunk(&self, x: &Tensor) -> Result<PaddedNhwc> {
         let stem_in = Want { f32: !self.stem.reads_bf16(), bf16: self.stem.reads_bf16() };
-        let x = Act::from_f32(PaddedNhwc::from_nchw(x, self.stem.conv.padding)?, stem_in)?;
+        let x = Act::from_f32(PaddedNhwc::from_nchw(x, self.stem.conv.padding)?, stem_in);
         let output = Want { f32: true, bf16: false };
         let first_wants = self.blocks.first().map_or(output, FastBlock::input_wants);
         let stem_ep = Epilogue { residual: None, relu: true };
@@ -230,7 +230,7 @@ impl FastResNet18 {
                     let (f32, bf16) = pool::max_pool_3x3_s2_and_round(&y, 1)?;
                     Act { f32: Some(f32), bf16: Some(bf16) }
                 } else {
-                    Act::from_f32(pool::max_pool_3x3_s2(&y, 1)?, first_wants)?
+                    Act::from_f32(pool::max_pool_3x3_s2(&y, 1)?, first_wants)
                 }
             }
             Stem::Cifar => self.stem.forward(&x, stem_ep, 1, first_wants)?,

@@ -46,6 +46,24 @@ impl<T> BufferPool<T> {
         v
     }
 
+    /// `len` copies of `zero`, written on all threads (one-thread `memset` of a multi-MB map
+    /// costs as much as the conv that fills it).
+    pub(crate) fn take_zeroed(&self, len: usize, zero: T) -> Vec<T>
+    where
+        T: Copy + Send + Sync,
+    {
+        use rayon::prelude::*;
+        let mut v = self.take(len);
+        v.spare_capacity_mut()[..len].par_chunks_mut(1 << 15).for_each(|chunk| {
+            for e in chunk {
+                e.write(zero);
+            }
+        });
+        // SAFETY: all `len` elements were initialised just above.
+        unsafe { v.set_len(len) };
+        v
+    }
+
     /// Hand a buffer back (its values are not kept).
     pub(crate) fn give(&self, mut buf: Vec<T>) {
         if buf.capacity() * std::mem::size_of::<T>() < MIN_POOLED_BYTES {

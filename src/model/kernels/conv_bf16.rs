@@ -25,7 +25,7 @@ use super::amx::{self, f32_to_bf16, TileConfig};
 use super::buffers::{BF16_MAPS, F32_MAPS};
 use super::conv::{ConvWeights, SendPtr};
 use super::epilogue::Epilogue;
-use super::nhwc::{PaddedNhwc, Unfilled};
+use super::nhwc::{fill_border, PaddedNhwc, Unfilled};
 use super::simd::simd_fn;
 
 /// K values per A-tile row / B-tile pair-row group: 64 bytes of bf16.
@@ -60,19 +60,9 @@ impl AlignedBf16 {
     const ALIGN: usize = 64;
     const ALIGN_ELEMS: usize = Self::ALIGN / std::mem::size_of::<u16>();
 
-    /// Zeroed on all threads (one-thread `memset` of a multi-MB map costs as much as a conv;
-    /// see `PaddedNhwc::zeros`).
     fn zeros(len: usize) -> Self {
-        let total = len + Self::ALIGN_ELEMS;
-        let mut buf = BF16_MAPS.take(total);
-        buf.spare_capacity_mut()[..total].par_chunks_mut(1 << 15).for_each(|chunk| {
-            for v in chunk {
-                v.write(0);
-            }
-        });
-        // SAFETY: all `total` elements were initialised just above.
-        unsafe { buf.set_len(total) };
-        let start = buf.as_ptr().align_offset(64);
+        let buf = BF16_MAPS.take_zeroed(len + Self::ALIGN_ELEMS, 0);
+        let start = buf.as_ptr().align_offset(Self::ALIGN);
         debug_assert!(start < Self::ALIGN_ELEMS);
         Self { buf, start, len }
     }
@@ -293,10 +283,10 @@ impl ConvWeights {
             // The flat plan wrote junk on the side borders between rows: the next conv reads
             // them as padding.
             if let Some(o) = out.as_mut() {
-                zero_side_columns(&mut o.data, (batch, oh, ow, cout, out_pad), 0.0);
+                o.zero_border();
             }
             if let Some(r) = rounded.as_mut() {
-                zero_side_columns(r.data.as_mut_slice(), (batch, oh, ow, cout, out_pad), 0);
+                fill_border(r.data.as_mut_slice(), (batch, oh, ow, cout, out_pad), 0);
             }
         }
         Ok((out, rounded))
@@ -458,18 +448,6 @@ impl SegmentPlan {
         }
         out
     }
-}
-
-/// Zero the side-border pixels (columns `< pad` and `≥ pad + w`) of every interior row (on one
-/// thread: a sliver of the map).
-fn zero_side_columns<T: Copy>(data: &mut [T], (batch, h, w, c, pad): (usize, usize, usize, usize, usize), zero: T) {
-    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
-    data[..batch * hp * wp * c].chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
-        if (pad..pad + h).contains(&(r % hp)) {
-            row[..pad * c].fill(zero);
-            row[(pad + w) * c..].fill(zero);
-        }
-    });
 }
 
 simd_fn! {

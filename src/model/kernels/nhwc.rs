@@ -31,15 +31,7 @@ impl PaddedNhwc {
     /// which for a multi-MB map cost as much as the conv that fills it (perf, issue #8).
     pub fn zeros(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
         let len = batch * (h + 2 * pad) * (w + 2 * pad) * c;
-        let mut data = F32_MAPS.take(len);
-        data.spare_capacity_mut()[..len].par_chunks_mut(1 << 15).for_each(|chunk| {
-            for v in chunk {
-                v.write(0.0);
-            }
-        });
-        // SAFETY: all `len` elements were initialised just above.
-        unsafe { data.set_len(len) };
-        Self { data, batch, h, w, c, pad }
+        Self { data: F32_MAPS.take_zeroed(len, 0.0), batch, h, w, c, pad }
     }
 
     /// Padded height.
@@ -106,19 +98,26 @@ impl PaddedNhwc {
     /// Zero the border of every image: stages that compute over the flat padded grid leave
     /// junk there.
     pub fn zero_border(&mut self) {
-        let (hp, wp, c, pad, h, w) = (self.hp(), self.wp(), self.c, self.pad, self.h, self.w);
-        if pad == 0 {
-            return;
+        fill_border(&mut self.data, (self.batch, self.h, self.w, self.c, self.pad), 0.0);
+    }
+}
+
+/// Set the border pixels (the first and last `pad` rows, and the first and last `pad` columns
+/// of the others) of every image of a padded NHWC map with geometry `(batch, h, w, c, pad)` to
+/// `value`. On one thread: the border is a sliver of the map, and a parallel pass would wake the
+/// other thread for every conv.
+pub(crate) fn fill_border<E: Copy>(map: &mut [E], (batch, h, w, c, pad): (usize, usize, usize, usize, usize), value: E) {
+    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+    if pad == 0 {
+        return;
+    }
+    for (r, row) in map[..batch * hp * wp * c].chunks_mut(wp * c).enumerate() {
+        if (pad..pad + h).contains(&(r % hp)) {
+            row[..pad * c].fill(value);
+            row[(pad + w) * c..].fill(value);
+        } else {
+            row.fill(value);
         }
-        self.data.par_chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
-            let y = r % hp;
-            if y < pad || y >= pad + h {
-                row.fill(0.0);
-            } else {
-                row[..pad * c].fill(0.0);
-                row[(pad + w) * c..].fill(0.0);
-            }
-        });
     }
 }
 
@@ -177,25 +176,7 @@ impl<T: Copy> Unfilled<T> {
         head.iter_mut().chain(tail.iter_mut()).for_each(|v| {
             v.write(zero);
         });
-        if pad > 0 {
-            let zero_all = |part: &mut [std::mem::MaybeUninit<T>]| {
-                for v in part {
-                    v.write(zero);
-                }
-            };
-            // On one thread: the border is a sliver of the map, and a parallel pass would wake the
-            // other thread for every conv.
-            map.chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
-                let y = r % hp;
-                if y < pad || y >= pad + h {
-                    zero_all(row);
-                } else {
-                    let (left, rest) = row.split_at_mut(pad * c);
-                    zero_all(left);
-                    zero_all(&mut rest[w * c..]);
-                }
-            });
-        }
+        fill_border(map, (batch, h, w, c, pad), std::mem::MaybeUninit::new(zero));
         Self { buf, start, total: start + len + slack }
     }
 

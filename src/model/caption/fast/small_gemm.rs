@@ -213,18 +213,30 @@ mod tests {
         }
     }
 
+    /// Whether the packed kernel runs here (else the test says why it checks nothing).
+    fn kernel_available() -> bool {
+        let ok = PackedWeight::available();
+        if !ok {
+            eprintln!("no AVX-512 on this CPU: the packed kernel is not used here");
+        }
+        ok
+    }
+
+    /// An `m × k` input and a `k × n` weight, from `next`.
+    fn random_case(next: &mut impl FnMut() -> f32, m: usize, k: usize, n: usize) -> (Vec<f32>, Vec<f32>) {
+        ((0..m * k).map(|_| next()).collect(), (0..k * n).map(|_| next()).collect())
+    }
+
     /// Against a plain triple loop, for row counts across the 6-row blocking and column counts
     /// that leave a partial panel (the vocabulary's 41).
     #[test]
     fn matches_naive_product() {
-        if !PackedWeight::available() {
-            eprintln!("no AVX-512 on this CPU: the packed kernel is not used here");
+        if !kernel_available() {
             return;
         }
         let mut next = uniform(7);
         for (m, k, n) in [(1, 8, 41), (5, 256, 768), (7, 33, 64), (13, 64, 130), (6, 512, 256)] {
-            let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
-            let wt: Vec<f32> = (0..k * n).map(|_| next()).collect();
+            let (x, wt) = random_case(&mut next, m, k, n);
             let bias: Vec<f32> = (0..n).map(|_| next()).collect();
             let packed = PackedWeight::new(&wt, k, n);
             for b in [None, Some(bias.as_slice())] {
@@ -245,14 +257,12 @@ mod tests {
     /// summation order), differ from the f32 product by that rounding, and switch back exactly.
     #[test]
     fn half_panels_equal_the_product_of_f16_rounded_weights() {
-        if !PackedWeight::available() {
-            eprintln!("no AVX-512 on this CPU: the packed kernel is not used here");
+        if !kernel_available() {
             return;
         }
         let mut next = uniform(11);
         for (m, k, n) in [(5, 256, 768), (3, 40, 41), (6, 512, 256)] {
-            let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
-            let wt: Vec<f32> = (0..k * n).map(|_| next()).collect();
+            let (x, wt) = random_case(&mut next, m, k, n);
             let mut packed = PackedWeight::new(&wt, k, n);
             let mut exact = vec![0f32; m * n];
             packed.forward(&x, m, None, &mut exact);
