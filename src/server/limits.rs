@@ -69,7 +69,7 @@ pub fn check_image<'a>(bytes: &'a [u8], limits: &Limits) -> Result<CheckedImage<
             return Err(ApiError::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported_image_format",
-                format!("PNM type {:?} is not accepted; of the PNM family only binary PPM (P6, 8-bit RGB) is", String::from_utf8_lossy(&bytes[..2.min(bytes.len())])),
+                format!("PNM type {:?} is not accepted; of the PNM family only binary PPM (P6, RGB) is", String::from_utf8_lossy(&bytes[..2.min(bytes.len())])),
             )
             .field("image"))
         }
