@@ -341,6 +341,9 @@ fn bf16_conv_equals_f32_conv_of_rounded_operands() {
         Case { batch: 3, cin: 32, cout: 32, h: 7, w: 7, k: 3, stride: 1, pad: 1 },
         // A flat run shorter than one tile (8 positions: 8-row tiles).
         Case { batch: 2, cin: 16, cout: 16, h: 2, w: 3, k: 3, stride: 1, pad: 1 },
+        // Weight tiles over the L2 budget (17 × 3 × 24 tiles of 1 KB): channels outer, 17 tiles
+        // (8 pairs + 1); every case above runs pixels outer.
+        Case { batch: 1, cin: 256, cout: 272, h: 4, w: 18, k: 3, stride: 1, pad: 1 },
     ];
     check_conv_cases(&cases, round_bf16, 1e-5, true);
 }

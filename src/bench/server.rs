@@ -118,8 +118,15 @@ pub struct StreamRun {
     pub preprocess: Option<Summary>,
     pub queue: Option<Summary>,
     /// End to end minus (model + decode + preprocess + queue): sockets, JSON, session store,
-    /// scheduling.
+    /// scheduling. It splits into the two below.
     pub transport: Option<Summary>,
+    /// Inside the server, outside the engine: the report's `timings_ms.total` (receipt of the
+    /// image → answer ready) minus model, decode, preprocess and queue: admission, the engine
+    /// hand-offs, the session store, the report's JSON.
+    pub in_server: Option<Summary>,
+    /// End to end minus the server's `total`: both WebSocket directions (client and server
+    /// framing, loopback, task wake-ups) and the client's JSON parse.
+    pub wire: Option<Summary>,
     pub rss_start_bytes: Option<u64>,
     pub rss_end_bytes: Option<u64>,
     /// (seconds since start, reports so far, RSS bytes), once a second.
@@ -200,6 +207,8 @@ struct StreamResult {
     decode: Vec<f64>,
     preprocess: Vec<f64>,
     queue: Vec<f64>,
+    /// The server's `timings_ms.total`.
+    server_total: Vec<f64>,
     dropped: BTreeMap<String, usize>,
     errors: usize,
     answered: usize,
@@ -304,6 +313,7 @@ async fn run_stream(
                 r.decode.push(timing("decode"));
                 r.preprocess.push(timing("preprocess"));
                 r.queue.push(timing("queue"));
+                r.server_total.push(timing("total"));
                 reports_total.fetch_add(1, Ordering::Relaxed);
             }
             Some("dropped") => *r.dropped.entry(v["reason"].as_str().unwrap_or("unknown").to_string()).or_default() += 1,
@@ -411,6 +421,9 @@ fn summarise(
     let transport: Vec<f64> = (0..overhead.len())
         .map(|i| overhead[i] - decode[i] - queue[i] - if preprocess[i].is_nan() { 0.0 } else { preprocess[i] })
         .collect();
+    let server_total = all(|r| &r.server_total);
+    let wire: Vec<f64> = latency.iter().zip(&server_total).map(|(l, t)| l - t).collect();
+    let in_server: Vec<f64> = transport.iter().zip(&wire).map(|(t, w)| t - w).collect();
     let sent: usize = results.iter().map(|r| r.sent).sum();
     let reports = latency.len();
     let mut dropped = BTreeMap::new();
@@ -444,6 +457,8 @@ fn summarise(
         preprocess: Summary::of(&preprocess),
         queue: Summary::of(&queue),
         transport: Summary::of(&transport),
+        in_server: Summary::of(&in_server),
+        wire: Summary::of(&wire),
         rss_start_bytes: rss_start,
         rss_end_bytes: rss_end,
         rss_timeline,
@@ -559,11 +574,13 @@ pub fn render_text(r: &ServerBenchReport) -> String {
         s += &format!("  model (ms)       {}\n", q(&run.model));
         s += &format!("  overhead (ms)    {}   (end to end − model)\n", q(&run.overhead));
         s += &format!(
-            "    decode         {}\n    preprocess     {}\n    queue          {}\n    transport      {}\n",
+            "    decode         {}\n    preprocess     {}\n    queue          {}\n    transport      {}\n      in server    {}\n      wire         {}\n",
             q(&run.decode),
             q(&run.preprocess),
             q(&run.queue),
-            q(&run.transport)
+            q(&run.transport),
+            q(&run.in_server),
+            q(&run.wire)
         );
         for (i, p) in run.per_stream.iter().enumerate() {
             s += &format!("  stream {i}: {}\n", q(p));

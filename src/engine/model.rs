@@ -2,6 +2,7 @@
 //! boxes into Reports. `model::mtl::MtlModel` implements it.
 
 use crate::model::error::ModelError;
+use crate::model::kernels::buffers::FRAME_PIXELS;
 use crate::protocol::{BoxInput, ModelInfo, Report};
 
 /// A decoded frame and its boxes, ready for the model.
@@ -21,6 +22,15 @@ impl std::fmt::Debug for FrameInput {
             .field("boxes", &self.boxes.len())
             .field("prepared", &self.prepared.as_ref().map(|t| t.dims().to_vec()))
             .finish()
+    }
+}
+
+/// The decoded pixels go back to the frame pool (`model::kernels::buffers::FRAME_PIXELS`, where
+/// `server::limits::decode` takes them): freeing a multi-MB frame unmapped it on the thread
+/// that happened to drop it, the connection's task on the answer's path.
+impl Drop for FrameInput {
+    fn drop(&mut self) {
+        FRAME_PIXELS.give(std::mem::take(&mut self.image).into_raw());
     }
 }
 

@@ -35,7 +35,12 @@ pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<E
         }
         stats.batch_sizes.observe(inputs.len() as f64);
         let results = infer_isolating_panics(model.as_ref(), &inputs, &stats);
-        for (((reply, timings), result), input) in replies.into_iter().zip(results).zip(inputs) {
+        // The model's input tensors are freed after every answer is out: freeing one (1 MB for
+        // the default model) shrinks the allocator's heap, ≈ 0.3 ms, and the connection task
+        // that dropped it with the frame did so before sending its answer (`bench server`).
+        let mut spent = Vec::with_capacity(inputs.len());
+        for (((reply, timings), result), mut input) in replies.into_iter().zip(results).zip(inputs) {
+            spent.push(input.prepared.take());
             match &result {
                 Ok(_) => stats.frames_ok.fetch_add(1, Ordering::Relaxed),
                 Err(_) => stats.frames_failed.fetch_add(1, Ordering::Relaxed),
@@ -44,6 +49,7 @@ pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<E
             let frame = Some(Box::new(input));
             let _ = reply.send(Outcome::Done { result: result.map(Box::new), timings, batch_size: n, frame });
         }
+        drop(spent);
     }
 }
 

@@ -5,9 +5,11 @@
 use std::io::Cursor;
 
 use axum::http::StatusCode;
+use image::ImageDecoder;
 use serde::{Deserialize, Serialize};
 
 use super::error::ApiError;
+use crate::model::kernels::buffers::FRAME_PIXELS;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -157,24 +159,34 @@ fn has_jpeg_end_marker(bytes: &[u8]) -> bool {
 }
 
 /// Decode a checked image to RGB, with the decoder's own allocation limits as a second guard.
+/// 8-bit RGB lands in a recycled buffer (`FRAME_PIXELS`, given back when the frame is dropped),
+/// the common case for camera frames; other layouts are converted.
 pub fn decode(img: &CheckedImage<'_>, limits: &Limits) -> Result<image::RgbImage, ApiError> {
+    let rgb = |pixels: Vec<u8>| image::RgbImage::from_raw(img.width, img.height, pixels).expect("length checked");
+    let len = img.width as usize * img.height as usize * 3;
     if let Some(at) = img.raw_rgb_at {
         // Raw 8-bit RGB, length checked in `check_image`: one copy (`image`'s PNM reader
         // took ≈ 2 ms for 1280×1024, this ≈ a memcpy).
-        let len = img.width as usize * img.height as usize * 3;
-        return Ok(image::RgbImage::from_raw(img.width, img.height, img.bytes[at..at + len].to_vec()).expect("length checked"));
+        let mut pixels = FRAME_PIXELS.take(len);
+        pixels.extend_from_slice(&img.bytes[at..at + len]);
+        return Ok(rgb(pixels));
     }
+    let undecodable = |e: image::ImageError| {
+        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("cannot decode the {:?} image: {e}", img.format)).field("image")
+    };
     let mut reader = image::ImageReader::with_format(Cursor::new(img.bytes), img.format);
     let mut dec_limits = image::Limits::default();
     dec_limits.max_image_width = Some(limits.max_image_width);
     dec_limits.max_image_height = Some(limits.max_image_height);
     dec_limits.max_alloc = Some(limits.max_image_pixels.saturating_mul(8));
     reader.limits(dec_limits);
-    let decoded = reader.decode().map_err(|e| {
-        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("cannot decode the {:?} image: {e}", img.format))
-            .field("image")
-    })?;
-    Ok(decoded.into_rgb8())
+    let decoder = reader.into_decoder().map_err(undecodable)?;
+    if decoder.color_type() == image::ColorType::Rgb8 && decoder.dimensions() == (img.width, img.height) {
+        let mut pixels = FRAME_PIXELS.take_filled(len, 0);
+        decoder.read_image(&mut pixels).map_err(undecodable)?;
+        return Ok(rgb(pixels));
+    }
+    Ok(image::DynamicImage::from_decoder(decoder).map_err(undecodable)?.into_rgb8())
 }
 
 #[cfg(test)]

@@ -11,7 +11,7 @@ pub mod imagenet_resnet;
 pub mod resize;
 pub mod roi_align;
 
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use image::RgbImage;
 
@@ -46,11 +46,15 @@ impl ConvBackend {
 
 /// An image as a `[1, 3, H, W]` f32 tensor in [0, 1] (RGB, no normalisation: SPEC §9.11).
 pub fn image_tensor(rgb: &[u8], w: usize, h: usize, device: &Device) -> Result<Tensor> {
-    Tensor::from_slice(rgb, (h, w, 3), device)?
-        .to_dtype(DType::F32)?
-        .affine(1.0 / 255.0, 0.0)?
-        .permute((2, 0, 1))?
-        .unsqueeze(0)
+    Tensor::from_vec(unit_range(rgb), (h, w, 3), device)?.permute((2, 0, 1))?.unsqueeze(0)
+}
+
+/// Bytes to f32 in [0, 1] in one pass: the values of candle's `to_dtype(F32)` then
+/// `affine(1/255, 0)` (which computes `v · f32(1/255) + 0`), without their two intermediate
+/// tensors (0.5 → 0.1 ms for a 320×256 frame, with the allocator's trims).
+fn unit_range(bytes: &[u8]) -> Vec<f32> {
+    let scale = (1.0f64 / 255.0) as f32;
+    bytes.iter().map(|&b| b as f32 * scale + 0.0).collect()
 }
 
 impl Extractor {
@@ -160,11 +164,7 @@ impl Extractor {
                 for b in boxes {
                     all.extend(resize::crop_resize(image, *b, s));
                 }
-                Tensor::from_vec(all, (boxes.len(), s, s, 3), device)?
-                    .to_dtype(DType::F32)?
-                    .affine(1.0 / 255.0, 0.0)?
-                    .permute((0, 3, 1, 2))?
-                    .contiguous()
+                Tensor::from_vec(unit_range(&all), (boxes.len(), s, s, 3), device)?.permute((0, 3, 1, 2))?.contiguous()
             }
             Extractor::Frame { cfg, .. } => {
                 let (w, h) = image.dimensions();
@@ -203,4 +203,20 @@ pub fn frame_rois(boxes: &[[i64; 4]], frame_wh: (u32, u32), input_wh: [usize; 2]
         .iter()
         .map(|b| [b[0] as f32 * sx, b[1] as f32 * sy, (b[2] + 1) as f32 * sx, (b[3] + 1) as f32 * sy])
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor};
+
+    /// The one-pass conversion gives candle's `to_dtype` + `affine` values bit for bit, for
+    /// every byte value (the reference parity of preprocessing rests on it).
+    #[test]
+    fn unit_range_is_candles_affine_bit_for_bit() {
+        let bytes: Vec<u8> = (0..=255).collect();
+        let candle = Tensor::from_slice(&bytes, 256, &Device::Cpu).unwrap().to_dtype(DType::F32).unwrap().affine(1.0 / 255.0, 0.0).unwrap();
+        let candle: Vec<u32> = candle.to_vec1::<f32>().unwrap().into_iter().map(f32::to_bits).collect();
+        let ours: Vec<u32> = super::unit_range(&bytes).into_iter().map(f32::to_bits).collect();
+        assert_eq!(ours, candle);
+    }
 }

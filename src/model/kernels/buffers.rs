@@ -1,4 +1,5 @@
-//! A small pool of the extractor's multi-MB activation buffers, reused across layers and frames.
+//! Small pools of multi-MB buffers reused across layers and frames: the extractor's activation
+//! maps, and the server's decoded frames.
 //!
 //! Why: a fresh map every conv is a fresh mapping (glibc serves blocks this large with `mmap`,
 //! and the server pins its threshold at 1 MiB, `server::alloc`), and the kernel must fault in
@@ -14,35 +15,63 @@
 //! 782 MiB (`bench model --variant crop --boxes 6 --dtype bf16`); the default model's maps are
 //! ≤ 1.4 MB. Plain best fit: reserving large buffers for large maps used more memory (log
 //! entry 23).
+//!
+//! Decoded frames (`FRAME_PIXELS`): a 1280×1024 RGB frame is 3.9 MB. Freed, it was unmapped on
+//! the connection's task, 0.8 ms p50 on the answer's path (`bench server`, log entry 25), and
+//! the next frame's decode faulted a fresh mapping in again.
 
 use std::sync::Mutex;
 
 /// Buffers smaller than this come and go through the allocator as usual.
 const MIN_POOLED_BYTES: usize = 1 << 20;
-/// Buffers kept per element type.
+/// Activation maps kept per element type.
 const MAX_POOLED: usize = 12;
 
+/// Buffers kept, best fit. A buffer keeps its values while pooled (the `Vec`'s length is left
+/// as it was), so `take_filled` can hand back initialised memory without writing it again.
 pub(crate) struct BufferPool<T> {
     free: Mutex<Vec<Vec<T>>>,
+    max: usize,
 }
 
 impl<T> BufferPool<T> {
-    pub(crate) const fn new() -> Self {
-        Self { free: Mutex::new(Vec::new()) }
+    /// A pool keeping at most `max` buffers.
+    pub(crate) const fn new(max: usize) -> Self {
+        Self { free: Mutex::new(Vec::new()), max }
+    }
+
+    /// The smallest pooled buffer with room for `len` values, values kept, else None.
+    fn best_fit(&self, len: usize) -> Option<Vec<T>> {
+        if len * std::mem::size_of::<T>() < MIN_POOLED_BYTES {
+            return None;
+        }
+        let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+        let best = free.iter().enumerate().filter(|(_, b)| b.capacity() >= len).min_by_key(|(_, b)| b.capacity()).map(|(i, _)| i);
+        best.map(|i| free.swap_remove(i))
     }
 
     /// An empty `Vec` with room for `len` values: the smallest pooled buffer that fits, else a
     /// new allocation (with a huge-page hint, `nhwc::advise_huge_pages`).
     pub(crate) fn take(&self, len: usize) -> Vec<T> {
-        if len * std::mem::size_of::<T>() >= MIN_POOLED_BYTES {
-            let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
-            let best = free.iter().enumerate().filter(|(_, b)| b.capacity() >= len).min_by_key(|(_, b)| b.capacity()).map(|(i, _)| i);
-            if let Some(i) = best {
-                return free.swap_remove(i);
-            }
+        if let Some(mut v) = self.best_fit(len) {
+            v.clear();
+            return v;
         }
         let mut v = Vec::with_capacity(len);
         super::nhwc::advise_huge_pages(&mut v, len);
+        v
+    }
+
+    /// `len` initialised values, for a caller that overwrites them all (a decoder writing into
+    /// a slice): a pooled buffer's old values, then `fill` where it was shorter. Saves the pass
+    /// that zeroing a recycled multi-MB buffer would cost.
+    pub(crate) fn take_filled(&self, len: usize, fill: T) -> Vec<T>
+    where
+        T: Copy,
+    {
+        let mut v = self.best_fit(len).unwrap_or_else(|| self.take(len));
+        v.truncate(len);
+        v.resize(len, fill);
         v
     }
 
@@ -64,15 +93,14 @@ impl<T> BufferPool<T> {
         v
     }
 
-    /// Hand a buffer back (its values are not kept).
-    pub(crate) fn give(&self, mut buf: Vec<T>) {
+    /// Hand a buffer back.
+    pub(crate) fn give(&self, buf: Vec<T>) {
         if buf.capacity() * std::mem::size_of::<T>() < MIN_POOLED_BYTES {
             return;
         }
-        buf.clear();
         let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
         free.push(buf);
-        if free.len() > MAX_POOLED {
+        if free.len() > self.max {
             // Keep the smaller ones: the largest is the likeliest to be a one-off (a big batch).
             let largest = free.iter().enumerate().max_by_key(|(_, b)| b.capacity()).map(|(i, _)| i).expect("non-empty");
             free.swap_remove(largest);
@@ -86,9 +114,11 @@ impl<T> BufferPool<T> {
 }
 
 /// The f32 maps (`PaddedNhwc`).
-pub(crate) static F32_MAPS: BufferPool<f32> = BufferPool::new();
+pub(crate) static F32_MAPS: BufferPool<f32> = BufferPool::new(MAX_POOLED);
 /// The bf16 maps (`Bf16Map`).
-pub(crate) static BF16_MAPS: BufferPool<u16> = BufferPool::new();
+pub(crate) static BF16_MAPS: BufferPool<u16> = BufferPool::new(MAX_POOLED);
+/// Decoded RGB frames (`engine::model::FrameInput`): a few per stream are in flight at once.
+pub(crate) static FRAME_PIXELS: BufferPool<u8> = BufferPool::new(8);
 
 #[cfg(test)]
 mod tests {
@@ -96,7 +126,7 @@ mod tests {
 
     #[test]
     fn large_buffers_come_back_best_fit_and_the_pool_stays_bounded() {
-        let pool = BufferPool::<u8>::new();
+        let pool = BufferPool::<u8>::new(MAX_POOLED);
         let big = MIN_POOLED_BYTES * 2;
         let a = pool.take(big);
         let p = a.as_ptr();
@@ -116,5 +146,27 @@ mod tests {
         }
         assert_eq!(pool.pooled(), MAX_POOLED);
         drop(c);
+    }
+
+    #[test]
+    fn a_filled_take_keeps_a_pooled_buffers_values_and_fills_only_what_it_lacked() {
+        let pool = BufferPool::<u8>::new(2);
+        let n = MIN_POOLED_BYTES + 10;
+        pool.give(vec![7u8; n]);
+        let v = pool.take_filled(n - 5, 0);
+        assert_eq!((v.len(), v[0], v[n - 6]), (n - 5, 7, 7));
+        pool.give(v);
+        // Longer than the pooled values, within its capacity: old values, then the fill.
+        let mut short = Vec::with_capacity(2 * n);
+        short.resize(n, 3u8);
+        pool.give(short);
+        let w = pool.take_filled(n + 4, 9);
+        assert_eq!((w.len(), w[n - 1], w[n], w[n + 3]), (n + 4, 3, 9, 9));
+        // A plain take is empty, whatever it held.
+        pool.give(w);
+        assert!(pool.take(n).is_empty());
+        // None pooled: all fill.
+        let fresh = BufferPool::<u8>::new(1).take_filled(n, 5);
+        assert!(fresh.len() == n && fresh.iter().all(|&b| b == 5));
     }
 }

@@ -14,7 +14,12 @@
 //!
 //! Work unit: two 16-pixel segments of output rows × two 16-channel output tiles = the four
 //! f32 accumulator tiles; A and B tiles are reloaded per K step (the 2×2 pattern whose rate
-//! `bench::peak` measures). Rows of the output are split across rayon tasks.
+//! `bench::peak` measures). Rows of the output are split across rayon tasks. Within a task the
+//! units run pixels outer when all the weight tiles fit in L2 (each input run is then read
+//! once, and a pixel's channels are written together), channels outer otherwise. The epilogue
+//! was memory-bound (a third of the conv time stalled on its residual loads and output
+//! stores): while one unit multiplies, the lines the next unit's epilogue touches are
+//! prefetched, a few per K step (docs/PERFORMANCE.md, log entry 26).
 
 use std::mem::MaybeUninit;
 
@@ -27,6 +32,11 @@ use super::conv::{ConvWeights, SendPtr};
 use super::epilogue::Epilogue;
 use super::nhwc::{fill_border, PaddedNhwc, Unfilled};
 use super::simd::simd_fn;
+
+/// Weight tiles up to this size (half of a Sapphire Rapids core's L2) run pixels outer: each
+/// segment pair's A tiles are loaded once for all output channels. Measured on the paper crop
+/// variant (its 64- and 128-channel layers), six crops: 9–19 % faster (log entry 26).
+const B_RESIDENT_BYTES: usize = 1 << 20;
 
 /// K values per A-tile row / B-tile pair-row group: 64 bytes of bf16.
 const K_CHUNK: usize = 32;
@@ -311,8 +321,16 @@ impl ConvWeights {
         cfg.set(4, m_rows, K_CHUNK * 2).set(5, m_rows, K_CHUNK * 2).set(6, K_CHUNK / 2, N_TILE * 4).set(7, K_CHUNK / 2, N_TILE * 4);
 
         let threads = rayon::current_num_threads().max(1);
+        let pixels_outer = n_tiles * k_tiles * B_TILE_LEN * 2 <= B_RESIDENT_BYTES;
         plan.tasks(4 * threads).into_par_iter().for_each(|segs| {
             let mut acc = AccTiles([0f32; 4 * M_TILE * N_TILE]);
+            // This task's work units in order: (first of its two N tiles, its segment pair).
+            let items: Vec<(usize, &[Segment])> = if pixels_outer {
+                segs.chunks(2).flat_map(|p| (0..n_tiles).step_by(2).map(move |nt| (nt, p))).collect()
+            } else {
+                (0..n_tiles).step_by(2).flat_map(|nt| segs.chunks(2).map(move |p| (nt, p))).collect()
+            };
+            let steps = k * chunks;
             // SAFETY: AMX is available (checked in `enable_bf16`, which made `tiles`). A reads
             // stay inside `x.data`: a run starts at a pixel of the map (an output pixel's window,
             // or in the flat plan a border pixel between two rows' windows) and reads at most
@@ -320,37 +338,47 @@ impl ConvWeights {
             // within `tiles`. Tile stores go to `acc`.
             unsafe {
                 amx::load_config(&cfg);
-                for nt in (0..n_tiles).step_by(2) {
+                for (w, &(nt, pair)) in items.iter().enumerate() {
                     let two_n = nt + 1 < n_tiles;
                     let b0 = tiles.tiles.as_ptr().add(nt * k_tiles * B_TILE_LEN);
                     let b1 = b0.add(k_tiles * B_TILE_LEN);
-                    for pair in segs.chunks(2) {
-                        let two_m = pair.len() == 2;
-                        let a0 = (xin as *const u16).add(pair[0].a);
-                        let a1 = (xin as *const u16).add(pair[pair.len() - 1].a);
-                        amx::zero_accumulators();
-                        for dy in 0..k {
-                            for j in 0..chunks {
-                                let ka = dy * dy_step + j * K_CHUNK;
-                                let kb = (dy * chunks + j) * B_TILE_LEN;
-                                amx::step(a0.add(ka), a1.add(ka), a_stride, b0.add(kb), b1.add(kb), two_m, two_n);
+                    let two_m = pair.len() == 2;
+                    let a0 = (xin as *const u16).add(pair[0].a);
+                    let a1 = (xin as *const u16).add(pair[pair.len() - 1].a);
+                    // While this unit's tiles multiply, pull in the lines the next unit's
+                    // epilogue reads (residual) and writes (outputs), a few per K step: its
+                    // loads and stores then hit cache instead of stalling after the K loop.
+                    let next = items.get(w + 1).map(|&(nnt, np)| TileLines::new(nnt, np, n_tiles, m_rows, cout));
+                    let n_lines = next.as_ref().map_or(0, |l| l.rows());
+                    amx::zero_accumulators();
+                    let mut t = 0;
+                    for dy in 0..k {
+                        for j in 0..chunks {
+                            let ka = dy * dy_step + j * K_CHUNK;
+                            let kb = (dy * chunks + j) * B_TILE_LEN;
+                            amx::step(a0.add(ka), a1.add(ka), a_stride, b0.add(kb), b1.add(kb), two_m, two_n);
+                            if let Some(l) = &next {
+                                for r in t * n_lines / steps..(t + 1) * n_lines / steps {
+                                    l.prefetch(r, ep.residual.map(|rm| rm.data.as_ptr()), dst, dst16);
+                                }
                             }
+                            t += 1;
                         }
-                        amx::store_accumulators(acc.0.as_mut_ptr());
-                        for (si, &Segment { o, .. }) in pair.iter().enumerate() {
-                            for q in 0..if two_n { 2 } else { 1 } {
-                                let n0 = (nt + q) * N_TILE;
-                                let len = (m_rows - 1) * cout + N_TILE;
-                                // SAFETY: this task owns the pixels of its segments, in both
-                                // output maps (same layout): a segment that overlaps another
-                                // is in the same task (`SegmentPlan::tasks`); the slices cover
-                                // pixels o.. of this segment only.
-                                let d = dst.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len));
-                                let d16 = dst16.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len));
-                                let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
-                                let t = si * 2 + q;
-                                store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
-                            }
+                    }
+                    amx::store_accumulators(acc.0.as_mut_ptr());
+                    for (si, &Segment { o, .. }) in pair.iter().enumerate() {
+                        for q in 0..if two_n { 2 } else { 1 } {
+                            let n0 = (nt + q) * N_TILE;
+                            let len = (m_rows - 1) * cout + N_TILE;
+                            // SAFETY: this task owns the pixels of its segments, in both
+                            // output maps (same layout): a segment that overlaps another
+                            // is in the same task (`SegmentPlan::tasks`); the slices cover
+                            // pixels o.. of this segment only.
+                            let d = dst.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len));
+                            let d16 = dst16.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len));
+                            let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
+                            let t = si * 2 + q;
+                            store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
                         }
                     }
                 }
@@ -358,6 +386,60 @@ impl ConvWeights {
             }
         });
     }
+}
+
+/// The cache lines one work unit's epilogue touches, row by row: per segment, per N tile, per
+/// pixel, its 16 values in the residual and in each output map (two lines: f32 maps are not
+/// 64-byte aligned).
+struct TileLines<'a> {
+    nt: usize,
+    pair: &'a [Segment],
+    qs: usize,
+    m_rows: usize,
+    cout: usize,
+}
+
+impl<'a> TileLines<'a> {
+    fn new(nt: usize, pair: &'a [Segment], n_tiles: usize, m_rows: usize, cout: usize) -> Self {
+        Self { nt, pair, qs: if nt + 1 < n_tiles { 2 } else { 1 }, m_rows, cout }
+    }
+
+    fn rows(&self) -> usize {
+        self.pair.len() * self.qs * self.m_rows
+    }
+
+    /// Prefetch row `r` (of `rows()`): the residual's lines for reading, the outputs' for
+    /// writing. Only hints: an address past a map is never dereferenced.
+    #[inline(always)]
+    fn prefetch(&self, r: usize, residual: Option<*const f32>, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
+        let (seg, rest) = (r / (self.qs * self.m_rows), r % (self.qs * self.m_rows));
+        let (q, i) = (rest / self.m_rows, rest % self.m_rows);
+        let at = self.pair[seg].o + (self.nt + q) * N_TILE + i * self.cout;
+        if let Some(p) = residual {
+            prefetch_read(p.wrapping_add(at).cast());
+            prefetch_read(p.wrapping_add(at + N_TILE - 1).cast());
+        }
+        if let Some(d) = dst {
+            prefetch_write(d.at(at).cast());
+            prefetch_write(d.at(at + N_TILE - 1).cast());
+        }
+        if let Some(d) = dst16 {
+            prefetch_write(d.at(at).cast());
+            prefetch_write(d.at(at + N_TILE - 1).cast());
+        }
+    }
+}
+
+#[inline(always)]
+fn prefetch_read(p: *const u8) {
+    // SAFETY: a prefetch never faults and changes no architectural state.
+    unsafe { std::arch::asm!("prefetcht0 [{}]", in(reg) p, options(nostack, readonly, preserves_flags)) };
+}
+
+#[inline(always)]
+fn prefetch_write(p: *const u8) {
+    // SAFETY: as `prefetch_read`.
+    unsafe { std::arch::asm!("prefetchw [{}]", in(reg) p, options(nostack, readonly, preserves_flags)) };
 }
 
 /// A run of `SegmentPlan::rows` output pixels computed as one A tile: where its A rows start

@@ -5,7 +5,7 @@
 //! `tests/fast_kernels.rs`; training keeps the candle path (it needs autograd).
 
 pub mod amx;
-mod buffers;
+pub(crate) mod buffers;
 pub mod conv;
 pub mod conv_bf16;
 pub mod depthwise;
