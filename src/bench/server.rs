@@ -121,11 +121,13 @@ pub struct StreamRun {
     /// scheduling. It splits into the two below.
     pub transport: Option<Summary>,
     /// Inside the server, outside the engine: the report's `timings_ms.total` (receipt of the
-    /// image → answer ready) minus model, decode, preprocess and queue: admission, the engine
-    /// hand-offs, the session store, the report's JSON.
+    /// image → the engine's answer back on the connection) minus model, decode, preprocess and
+    /// queue: admission and the engine's hand-offs.
     pub in_server: Option<Summary>,
     /// End to end minus the server's `total`: both WebSocket directions (client and server
-    /// framing, loopback, task wake-ups) and the client's JSON parse.
+    /// framing, loopback, task wake-ups), the client's JSON parse, and what the server does
+    /// after stamping `total`: the session store's commit (each benchmark stream is a session,
+    /// and an answer waits for its commit), the report's JSON.
     pub wire: Option<Summary>,
     pub rss_start_bytes: Option<u64>,
     pub rss_end_bytes: Option<u64>,

@@ -32,12 +32,18 @@ const MAX_POOLED: usize = 12;
 pub(crate) struct BufferPool<T> {
     free: Mutex<Vec<Vec<T>>>,
     max: usize,
+    max_bytes: usize,
 }
 
 impl<T> BufferPool<T> {
     /// A pool keeping at most `max` buffers.
     pub(crate) const fn new(max: usize) -> Self {
-        Self { free: Mutex::new(Vec::new()), max }
+        Self::bounded(max, usize::MAX)
+    }
+
+    /// A pool keeping at most `max` buffers and `max_bytes` of capacity in all.
+    pub(crate) const fn bounded(max: usize, max_bytes: usize) -> Self {
+        Self { free: Mutex::new(Vec::new()), max, max_bytes }
     }
 
     /// The smallest pooled buffer with room for `len` values, values kept, else None.
@@ -100,7 +106,8 @@ impl<T> BufferPool<T> {
         }
         let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
         free.push(buf);
-        if free.len() > self.max {
+        let bytes = |free: &Vec<Vec<T>>| free.iter().map(|b| b.capacity() * std::mem::size_of::<T>()).sum::<usize>();
+        while free.len() > self.max || (!free.is_empty() && bytes(&free) > self.max_bytes) {
             // Keep the smaller ones: the largest is the likeliest to be a one-off (a big batch).
             let largest = free.iter().enumerate().max_by_key(|(_, b)| b.capacity()).map(|(i, _)| i).expect("non-empty");
             free.swap_remove(largest);
@@ -117,8 +124,10 @@ impl<T> BufferPool<T> {
 pub(crate) static F32_MAPS: BufferPool<f32> = BufferPool::new(MAX_POOLED);
 /// The bf16 maps (`Bf16Map`).
 pub(crate) static BF16_MAPS: BufferPool<u16> = BufferPool::new(MAX_POOLED);
-/// Decoded RGB frames (`engine::model::FrameInput`): a few per stream are in flight at once.
-pub(crate) static FRAME_PIXELS: BufferPool<u8> = BufferPool::new(8);
+/// Decoded RGB frames (`engine::model::FrameInput`): one stream has up to three in flight
+/// (queued, in the model, being answered). At most four frames and 32 MiB stay pooled: four
+/// 1280×1024 frames (15.7 MB), or one 4K frame; more streams allocate as before.
+pub(crate) static FRAME_PIXELS: BufferPool<u8> = BufferPool::bounded(4, 32 << 20);
 
 #[cfg(test)]
 mod tests {
@@ -149,7 +158,7 @@ mod tests {
     }
 
     #[test]
-    fn a_filled_take_keeps_a_pooled_buffers_values_and_fills_only_what_it_lacked() {
+    fn a_filled_take_keeps_pooled_values_and_the_byte_bound_drops_the_largest() {
         let pool = BufferPool::<u8>::new(2);
         let n = MIN_POOLED_BYTES + 10;
         pool.give(vec![7u8; n]);
@@ -165,6 +174,13 @@ mod tests {
         // A plain take is empty, whatever it held.
         pool.give(w);
         assert!(pool.take(n).is_empty());
+        // The byte bound drops the largest first: one buffer of 3 MiB does not fit 2.5 MiB.
+        let small = BufferPool::<u8>::bounded(4, MIN_POOLED_BYTES * 5 / 2);
+        small.give(Vec::with_capacity(MIN_POOLED_BYTES));
+        small.give(Vec::with_capacity(3 * MIN_POOLED_BYTES));
+        assert_eq!(small.pooled(), 1);
+        small.give(Vec::with_capacity(MIN_POOLED_BYTES));
+        assert_eq!(small.pooled(), 2);
         // None pooled: all fill.
         let fresh = BufferPool::<u8>::new(1).take_filled(n, 5);
         assert!(fresh.len() == n && fresh.iter().all(|&b| b == 5));
