@@ -35,7 +35,7 @@ use super::simd::simd_fn;
 
 /// Weight tiles up to this size (half of a Sapphire Rapids core's L2) run pixels outer: each
 /// segment pair's A tiles are loaded once for all output channels. Measured on the paper crop
-/// variant (its 64- and 128-channel layers), six crops: 9–19 % faster (log entry 26).
+/// variant (its 64- and 128-channel layers), six crops: 8–19 % faster (log entry 26).
 const B_RESIDENT_BYTES: usize = 1 << 20;
 
 /// K values per A-tile row / B-tile pair-row group: 64 bytes of bf16.
