@@ -249,6 +249,46 @@ mod tests {
         assert_eq!(check_image(&huge, &Limits::default()).err().unwrap().code, "image_too_large");
     }
 
+    /// Large enough (1.2 MB of RGB) that decoding goes through the frame pool: every format and
+    /// colour type gives `image`'s own pixels, also when the recycled buffer still holds an
+    /// earlier frame's values (a decoder must overwrite them all).
+    #[test]
+    fn pooled_decodes_give_the_decoders_own_pixels_for_every_layout() {
+        let (w, h) = (640u32, 640u32);
+        let encode = |img: image::DynamicImage, format: image::ImageFormat| {
+            let mut out = Vec::new();
+            match format {
+                image::ImageFormat::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90).encode_image(&img).unwrap(),
+                _ => img.write_to(&mut Cursor::new(&mut out), format).unwrap(),
+            }
+            out
+        };
+        let rgb = |seed: u32| image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7 + seed) as u8, (y * 3 + seed * 5) as u8, ((x ^ y) + seed) as u8]));
+        let cases = [
+            (image::DynamicImage::ImageRgb8(rgb(1)), image::ImageFormat::Jpeg),
+            (image::DynamicImage::ImageRgb8(rgb(2)), image::ImageFormat::Png),
+            // Converted, not decoded into the pool: RGBA, grey, 16-bit.
+            (image::DynamicImage::ImageRgba8(image::DynamicImage::ImageRgb8(rgb(3)).to_rgba8()), image::ImageFormat::Png),
+            (image::DynamicImage::ImageLuma8(image::DynamicImage::ImageRgb8(rgb(4)).to_luma8()), image::ImageFormat::Png),
+            (image::DynamicImage::ImageRgb16(image::DynamicImage::ImageRgb8(rgb(5)).to_rgb16()), image::ImageFormat::Png),
+            (image::DynamicImage::ImageRgb8(rgb(6)), image::ImageFormat::Jpeg),
+        ];
+        let mut ppm_bytes = format!("P6\n{w} {h}\n255\n").into_bytes();
+        ppm_bytes.extend_from_slice(rgb(7).as_raw());
+        let mut inputs: Vec<Vec<u8>> = cases.into_iter().map(|(img, f)| encode(img, f)).collect();
+        inputs.push(ppm_bytes);
+        for _round in 0..2 {
+            for bytes in &inputs {
+                let want = image::load_from_memory(bytes).unwrap().into_rgb8();
+                let checked = check_image(bytes, &Limits::default()).unwrap();
+                let got = decode(&checked, &Limits::default()).unwrap();
+                assert!(got == want, "{:?} decoded differently", checked.format);
+                // Back to the pool, as a served frame's pixels go when it is dropped.
+                FRAME_PIXELS.give(got.into_raw());
+            }
+        }
+    }
+
     #[test]
     fn small_png_decodes_and_other_formats_are_refused() {
         let bytes = png(6, 3);
