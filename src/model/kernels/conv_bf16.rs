@@ -27,7 +27,7 @@ use candle_core::{bail, Result};
 use rayon::prelude::*;
 
 use super::amx::{self, f32_to_bf16, TileConfig};
-use super::buffers::{BF16_MAPS, F32_MAPS};
+use super::buffers::BF16_MAPS;
 use super::conv::{ConvWeights, SendPtr};
 use super::epilogue::Epilogue;
 use super::nhwc::{fill_border, PaddedNhwc, Unfilled};
@@ -119,6 +119,22 @@ impl Bf16Map {
         Self { data: AlignedBf16::zeros(len + K_CHUNK), batch, h, w, c, pad }
     }
 
+    /// A map whose border and slack are zero and whose interior a kernel writes through
+    /// `Unfilled::ptr` (no zero-fill pass over it first).
+    pub(super) fn unfilled(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Unfilled<u16> {
+        Unfilled::new(&BF16_MAPS, batch, h, w, c, pad, K_CHUNK, AlignedBf16::ALIGN, 0u16)
+    }
+
+    /// The map of [`Bf16Map::unfilled`] once written.
+    ///
+    /// # Safety
+    /// Every interior value was written (`Unfilled::assume_filled`).
+    pub(super) unsafe fn assume_filled(u: Unfilled<u16>, batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        let (buf, start) = unsafe { u.assume_filled() };
+        let len = buf.len() - start;
+        Self { data: AlignedBf16 { buf, start, len }, batch, h, w, c, pad }
+    }
+
     /// The rounded values in the f32 map's layout (border included), then the zero slack.
     pub fn values(&self) -> &[u16] {
         self.data.as_slice()
@@ -189,6 +205,15 @@ simd_fn! {
     pub(super) fn round_to_bf16(dst: &mut [u16], src: &[f32]) {
         for (d, s) in dst.iter_mut().zip(src) {
             *d = f32_to_bf16(*s);
+        }
+    }
+}
+
+simd_fn! {
+    /// [`round_to_bf16`] into values not written yet.
+    pub(super) fn round_to_bf16_into(dst: &mut [MaybeUninit<u16>], src: &[f32]) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            d.write(f32_to_bf16(*s));
         }
     }
 }
@@ -270,8 +295,8 @@ impl ConvWeights {
         let (oh, ow) = self.check_output(batch, h, w, c, pad, ep, out_pad)?;
         let cout = self.cout;
         // Only the borders are zeroed: the tiles write every interior value (next comment).
-        let mut out = outputs.f32().then(|| Unfilled::new(&F32_MAPS, batch, oh, ow, cout, out_pad, 0, std::mem::align_of::<f32>(), 0f32));
-        let mut rounded = outputs.bf16().then(|| Unfilled::new(&BF16_MAPS, batch, oh, ow, cout, out_pad, K_CHUNK, AlignedBf16::ALIGN, 0u16));
+        let mut out = outputs.f32().then(|| PaddedNhwc::unfilled(batch, oh, ow, cout, out_pad));
+        let mut rounded = outputs.bf16().then(|| Bf16Map::unfilled(batch, oh, ow, cout, out_pad));
         let dst = out.as_mut().map(|u| SendPtr(u.ptr()));
         let dst16 = rounded.as_mut().map(|u| SendPtr(u.ptr()));
         let plan = SegmentPlan::new(self, xb, (oh, ow, out_pad));
@@ -279,16 +304,8 @@ impl ConvWeights {
         // SAFETY: `run_tiles` wrote every interior value of both maps: the plan's segments cover
         // every output pixel (`SegmentPlan::new`), and every channel (`cout` is a multiple of 16,
         // which `enable_bf16` checked, and the tile pairs cover all 16-channel tiles).
-        let mut out = out.map(|u| {
-            let (data, start) = unsafe { u.assume_filled() };
-            debug_assert_eq!(start, 0, "f32 maps start at their allocation");
-            PaddedNhwc { data, batch, h: oh, w: ow, c: cout, pad: out_pad }
-        });
-        let mut rounded = rounded.map(|u| {
-            let (buf, start) = unsafe { u.assume_filled() };
-            let len = buf.len() - start;
-            Bf16Map { data: AlignedBf16 { buf, start, len }, batch, h: oh, w: ow, c: cout, pad: out_pad }
-        });
+        let mut out = out.map(|u| unsafe { PaddedNhwc::assume_filled(u, batch, oh, ow, cout, out_pad) });
+        let mut rounded = rounded.map(|u| unsafe { Bf16Map::assume_filled(u, batch, oh, ow, cout, out_pad) });
         if plan.flat {
             // The flat plan wrote junk on the side borders between rows: the next conv reads
             // them as padding.

@@ -34,6 +34,22 @@ impl PaddedNhwc {
         Self { data: F32_MAPS.take_zeroed(len, 0.0), batch, h, w, c, pad }
     }
 
+    /// A map whose border is zero and whose interior a kernel writes through `Unfilled::ptr`
+    /// (no zero-fill pass over it first).
+    pub(crate) fn unfilled(batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Unfilled<f32> {
+        Unfilled::new(&F32_MAPS, batch, h, w, c, pad, 0, std::mem::align_of::<f32>(), 0.0)
+    }
+
+    /// The map of [`PaddedNhwc::unfilled`] once written.
+    ///
+    /// # Safety
+    /// Every interior value was written (`Unfilled::assume_filled`).
+    pub(crate) unsafe fn assume_filled(u: Unfilled<f32>, batch: usize, h: usize, w: usize, c: usize, pad: usize) -> Self {
+        let (data, start) = unsafe { u.assume_filled() };
+        debug_assert_eq!(start, 0, "f32 maps start at their allocation");
+        Self { data, batch, h, w, c, pad }
+    }
+
     /// Padded height.
     pub fn hp(&self) -> usize {
         self.h + 2 * self.pad

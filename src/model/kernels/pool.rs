@@ -4,7 +4,10 @@
 use candle_core::{bail, Device, Result, Tensor};
 use rayon::prelude::*;
 
-use super::conv_bf16::{bf16_rows, round_to_bf16, Bf16Map};
+use std::mem::MaybeUninit;
+
+use super::conv::SendPtr;
+use super::conv_bf16::{round_to_bf16_into, Bf16Map};
 use super::nhwc::PaddedNhwc;
 use super::simd::simd_fn;
 
@@ -26,37 +29,53 @@ fn max_pool_maybe_rounded(x: &PaddedNhwc, out_pad: usize, round: bool) -> Result
         bail!("fast max-pool: input needs a zero border of at least 1");
     }
     let (oh, ow) = ((x.h - 1) / 2 + 1, (x.w - 1) / 2 + 1);
-    let mut out = PaddedNhwc::zeros(x.batch, oh, ow, x.c, out_pad);
-    let (c, ohp) = (x.c, out.hp());
-    let row_len = out.wp() * c;
-    let mut rounded = round.then(|| Bf16Map::zeros(x.batch, oh, ow, x.c, out_pad));
-    let rows16 = bf16_rows(rounded.as_mut(), row_len, out.data.len() / row_len);
-    out.data.par_chunks_mut(row_len).zip(rows16.into_par_iter()).enumerate().for_each(|(r, (row, row16))| {
-        let (b, y) = (r / ohp, r % ohp);
-        if y < out_pad || y >= out_pad + oh {
-            return;
-        }
-        let iy = 2 * (y - out_pad) + x.pad - 1;
+    let (batch, c) = (x.batch, x.c);
+    // Only the borders are zeroed: every interior value is written below.
+    let mut out = PaddedNhwc::unfilled(batch, oh, ow, c, out_pad);
+    let mut rounded = round.then(|| Bf16Map::unfilled(batch, oh, ow, c, out_pad));
+    let dst = SendPtr(out.ptr());
+    let dst16 = rounded.as_mut().map(|u| SendPtr(u.ptr()));
+    let (ohp, owp) = (oh + 2 * out_pad, ow + 2 * out_pad);
+    (0..batch * oh).into_par_iter().for_each(|r| {
+        let (b, y) = (r / oh, r % oh);
+        let iy = 2 * y + x.pad - 1;
         let src = [0, 1, 2].map(|dy| x.offset(b, iy + dy, x.pad - 1));
-        let dst = &mut row[out_pad * c..(out_pad + ow) * c];
-        max_row(dst, &x.data, src, c);
-        if let Some(row16) = row16 {
-            round_to_bf16(&mut row16[out_pad * c..(out_pad + ow) * c], dst);
+        let o = ((b * ohp + y + out_pad) * owp + out_pad) * c;
+        // SAFETY: the interior of output row (b, y), in both maps (same layout), is this
+        // task's alone and lies inside them; `max_row` writes all of it.
+        unsafe {
+            let row = std::slice::from_raw_parts_mut(dst.at(o).cast::<MaybeUninit<f32>>(), ow * c);
+            max_row(row, &x.data, src, c);
+            if let Some(d16) = dst16 {
+                let row16 = std::slice::from_raw_parts_mut(d16.at(o).cast::<MaybeUninit<u16>>(), ow * c);
+                round_to_bf16_into(row16, std::slice::from_raw_parts(dst.at(o), ow * c));
+            }
         }
     });
+    // SAFETY: every interior row was written above.
+    let out = unsafe { PaddedNhwc::assume_filled(out, batch, oh, ow, c, out_pad) };
+    let rounded = rounded.map(|u| unsafe { Bf16Map::assume_filled(u, batch, oh, ow, c, out_pad) });
     Ok((out, rounded))
 }
 
 simd_fn! {
-    fn max_row(dst: &mut [f32], x: &[f32], src: [usize; 3], c: usize) {
+    /// One output row: per pixel, per run of up to 16 channels, the maximum of its 9 taps in
+    /// registers, written once.
+    fn max_row(dst: &mut [MaybeUninit<f32>], x: &[f32], src: [usize; 3], c: usize) {
         for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
-            px.fill(f32::NEG_INFINITY);
-            for &s in &src {
-                for dx in 0..3 {
-                    let o = s + (2 * ox + dx) * c;
-                    for (v, a) in px.iter_mut().zip(&x[o..o + c]) {
-                        *v = v.max(*a);
+            for c0 in (0..c).step_by(16) {
+                let n = (c - c0).min(16);
+                let mut m = [f32::NEG_INFINITY; 16];
+                for &s in &src {
+                    for dx in 0..3 {
+                        let o = s + (2 * ox + dx) * c + c0;
+                        for (v, a) in m[..n].iter_mut().zip(&x[o..o + n]) {
+                            *v = v.max(*a);
+                        }
                     }
+                }
+                for (d, v) in px[c0..c0 + n].iter_mut().zip(&m[..n]) {
+                    d.write(*v);
                 }
             }
         }
