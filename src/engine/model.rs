@@ -2,7 +2,7 @@
 //! boxes into Reports. `model::mtl::MtlModel` implements it.
 
 use crate::model::error::ModelError;
-use crate::model::kernels::buffers::FRAME_PIXELS;
+use crate::model::kernels::buffers::BufferPool;
 use crate::protocol::{BoxInput, ModelInfo, Report};
 
 /// A decoded frame and its boxes, ready for the model.
@@ -25,9 +25,15 @@ impl std::fmt::Debug for FrameInput {
     }
 }
 
-/// The decoded pixels go back to the frame pool (`model::kernels::buffers::FRAME_PIXELS`, where
-/// `server::limits::decode` takes them): freeing a multi-MB frame unmapped it on the thread
-/// that happened to drop it, the connection's task on the answer's path.
+/// Decoded RGB frames, reused: `server::limits::decode` decodes into them, a dropped
+/// `FrameInput` gives its pixels back. A 1280×1024 frame is 3.9 MB; freed, it was unmapped on the
+/// thread that dropped it (the connection's task, 0.8 ms p50 on the answer's path: `bench
+/// server`, docs/PERFORMANCE.md log entry 25), and the next decode faulted a fresh mapping in.
+/// One stream has up to three frames in flight (queued, in the model, being answered); at most
+/// four frames and 32 MiB stay pooled (four 1280×1024 frames, or one 4K frame), more streams
+/// allocate as before.
+pub(crate) static FRAME_PIXELS: BufferPool<u8> = BufferPool::bounded(4, 32 << 20);
+
 impl Drop for FrameInput {
     fn drop(&mut self) {
         FRAME_PIXELS.give(std::mem::take(&mut self.image).into_raw());

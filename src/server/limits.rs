@@ -9,7 +9,7 @@ use image::ImageDecoder;
 use serde::{Deserialize, Serialize};
 
 use super::error::ApiError;
-use crate::model::kernels::buffers::FRAME_PIXELS;
+use crate::engine::model::FRAME_PIXELS;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -1,5 +1,5 @@
 //! Small pools of multi-MB buffers reused across layers and frames: the extractor's activation
-//! maps, and the server's decoded frames.
+//! maps here, and the server's decoded frames (`engine::model::FRAME_PIXELS`).
 //!
 //! Why: a fresh map every conv is a fresh mapping (glibc serves blocks this large with `mmap`,
 //! and the server pins its threshold at 1 MiB, `server::alloc`), and the kernel must fault in
@@ -15,10 +15,6 @@
 //! 782 MiB (`bench model --variant crop --boxes 6 --dtype bf16`); the default model's maps are
 //! ≤ 1.4 MB. Plain best fit: reserving large buffers for large maps used more memory (log
 //! entry 23).
-//!
-//! Decoded frames (`FRAME_PIXELS`): a 1280×1024 RGB frame is 3.9 MB. Freed, it was unmapped on
-//! the connection's task, 0.8 ms p50 on the answer's path (`bench server`, log entry 25), and
-//! the next frame's decode faulted a fresh mapping in again.
 
 use std::sync::Mutex;
 
@@ -57,12 +53,19 @@ impl<T> BufferPool<T> {
     }
 
     /// An empty `Vec` with room for `len` values: the smallest pooled buffer that fits, else a
-    /// new allocation (with a huge-page hint, `nhwc::advise_huge_pages`).
+    /// new allocation.
     pub(crate) fn take(&self, len: usize) -> Vec<T> {
-        if let Some(mut v) = self.best_fit(len) {
-            v.clear();
-            return v;
+        match self.best_fit(len) {
+            Some(mut v) => {
+                v.clear();
+                v
+            }
+            None => Self::fresh(len),
         }
+    }
+
+    /// A new, empty allocation for `len` values, with a huge-page hint (`nhwc::advise_huge_pages`).
+    fn fresh(len: usize) -> Vec<T> {
         let mut v = Vec::with_capacity(len);
         super::nhwc::advise_huge_pages(&mut v, len);
         v
@@ -75,7 +78,7 @@ impl<T> BufferPool<T> {
     where
         T: Copy,
     {
-        let mut v = self.best_fit(len).unwrap_or_else(|| self.take(len));
+        let mut v = self.best_fit(len).unwrap_or_else(|| Self::fresh(len));
         v.truncate(len);
         v.resize(len, fill);
         v
@@ -124,10 +127,6 @@ impl<T> BufferPool<T> {
 pub(crate) static F32_MAPS: BufferPool<f32> = BufferPool::new(MAX_POOLED);
 /// The bf16 maps (`Bf16Map`).
 pub(crate) static BF16_MAPS: BufferPool<u16> = BufferPool::new(MAX_POOLED);
-/// Decoded RGB frames (`engine::model::FrameInput`): one stream has up to three in flight
-/// (queued, in the model, being answered). At most four frames and 32 MiB stay pooled: four
-/// 1280×1024 frames (15.7 MB), or one 4K frame; more streams allocate as before.
-pub(crate) static FRAME_PIXELS: BufferPool<u8> = BufferPool::bounded(4, 32 << 20);
 
 #[cfg(test)]
 mod tests {

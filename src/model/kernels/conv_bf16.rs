@@ -406,8 +406,8 @@ impl ConvWeights {
 }
 
 /// The cache lines one work unit's epilogue touches, row by row: per segment, per N tile, per
-/// pixel, its 16 values in the residual and in each output map (two lines: f32 maps are not
-/// 64-byte aligned).
+/// pixel, its 16 values in the residual and in each output map (two lines for the f32 maps,
+/// which are not 64-byte aligned; one for the bf16 map).
 struct TileLines<'a> {
     nt: usize,
     pair: &'a [Segment],
@@ -440,9 +440,10 @@ impl<'a> TileLines<'a> {
             prefetch_write(d.at(at).cast());
             prefetch_write(d.at(at + N_TILE - 1).cast());
         }
+        // A bf16 row (32 bytes, at a multiple of 16 values from a 64-byte-aligned start) lies
+        // in one line.
         if let Some(d) = dst16 {
             prefetch_write(d.at(at).cast());
-            prefetch_write(d.at(at + N_TILE - 1).cast());
         }
     }
 }
