@@ -51,7 +51,8 @@ pub fn image_tensor(rgb: &[u8], w: usize, h: usize, device: &Device) -> Result<T
 
 /// Bytes to f32 in [0, 1] in one pass: the values of candle's `to_dtype(F32)` then
 /// `affine(1/255, 0)` (which computes `v · f32(1/255) + 0`), without their two intermediate
-/// tensors (0.5 → 0.1 ms for a 320×256 frame, with the allocator's trims).
+/// tensors (for a 320×256 frame, min of 200 in a throwaway loop: 0.50 → 0.31 ms; p50 0.54 →
+/// 0.44 ms, the rest being the allocator).
 fn unit_range(bytes: &[u8]) -> Vec<f32> {
     let scale = (1.0f64 / 255.0) as f32;
     bytes.iter().map(|&b| b as f32 * scale + 0.0).collect()
