@@ -184,7 +184,8 @@ fn conv_without_bias_and_shape_errors() {
 
 #[test]
 fn depthwise_matches_the_candle_cbs_kernel() {
-    for (b, c, h, w) in [(2, 16, 7, 9), (1, 3, 5, 4), (3, 64, 12, 11)] {
+    // Channel counts that take the 16-, 8- and 1-channel runs of the row kernel.
+    for (b, c, h, w) in [(2, 16, 7, 9), (1, 3, 5, 4), (3, 64, 12, 11), (1, 24, 6, 5), (2, 43, 4, 7)] {
         let x = rand(&[b, c, h, w]);
         let k = rand(&[c, 1, 3, 3]);
         let bias = rand(&[c]);
@@ -192,15 +193,26 @@ fn depthwise_matches_the_candle_cbs_kernel() {
         let dw = DepthwiseWeights::from_kernel(&k, &bias).unwrap();
         let base = depthwise3x3(&x, &k).unwrap().broadcast_add(&bias.reshape((1, c, 1, 1)).unwrap()).unwrap();
         let resp = PaddedNhwc::from_nchw(&res, 1).unwrap();
-        let got = dw.forward(&PaddedNhwc::from_nchw(&x, 1).unwrap(), Epilogue { residual: Some(&resp), relu: true }, 1).unwrap();
+        let xp = PaddedNhwc::from_nchw(&x, 1).unwrap();
+        let ep = Epilogue { residual: Some(&resp), relu: true };
+        let got = dw.forward(&xp, ep, 1).unwrap();
         assert_eq!(border_max(&got), 0.0, "depthwise border");
-        // Rounded in the same pass: the same f32 output and its exact bf16 rounding.
-        let (same, rounded) = dw.forward_and_round(&PaddedNhwc::from_nchw(&x, 1).unwrap(), Epilogue { residual: Some(&resp), relu: true }, 1).unwrap();
-        assert_eq!(same.data, got.data);
-        assert!(rounded.values() == Bf16Map::from_f32(&got).values(), "depthwise {b}×{c}×{h}×{w}: rounded copy differs");
-        let want = (base + &res).unwrap().relu().unwrap();
+        // Both maps in one pass: the same f32 output and its exact bf16 rounding; the bf16 map
+        // alone: the same rounding.
+        let (same, rounded) = dw.forward_to(&xp, ep, 1, Bf16Outputs::Both).unwrap();
+        assert_eq!(same.unwrap().data, got.data);
+        assert!(rounded.unwrap().values() == Bf16Map::from_f32(&got).values(), "depthwise {b}×{c}×{h}×{w}: rounded copy differs");
+        let (none, alone) = dw.forward_to(&xp, ep, 1, Bf16Outputs::Bf16).unwrap();
+        assert!(none.is_none());
+        assert!(alone.unwrap().values() == Bf16Map::from_f32(&got).values(), "depthwise {b}×{c}×{h}×{w}: bf16-only map differs");
+        let want = (&base + &res).unwrap().relu().unwrap();
         let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
         assert!(d <= TOL, "depthwise {b}×{c}×{h}×{w}: {d}");
+        // Without residual or ReLU, and into a wider border.
+        let plain = dw.forward(&xp, Epilogue::default(), 2).unwrap();
+        assert_eq!((plain.pad, border_max(&plain)), (2, 0.0));
+        let d = rel_diff(&plain.to_nchw(&cpu()).unwrap(), &base);
+        assert!(d <= TOL, "depthwise {b}×{c}×{h}×{w} without epilogue: {d}");
     }
 }
 

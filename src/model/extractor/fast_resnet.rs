@@ -44,12 +44,8 @@ impl FastUnit {
                     Some(xb) => self.conv.forward_bf16(xb, Epilogue::default(), 1)?,
                     None => self.conv.forward(x.f32()?, Epilogue::default(), 1)?,
                 };
-                if want.bf16 {
-                    let (f32, bf16) = dw.forward_and_round(&y, ep, out_pad)?;
-                    Ok(Act { f32: Some(f32), bf16: Some(bf16) })
-                } else {
-                    Ok(Act::from_f32(dw.forward(&y, ep, out_pad)?, want))
-                }
+                let (f32, bf16) = dw.forward_to(&y, ep, out_pad, Bf16Outputs::new(want.f32, want.bf16))?;
+                Ok(Act { f32, bf16 })
             }
         }
     }

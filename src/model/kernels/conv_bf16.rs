@@ -140,12 +140,6 @@ impl Bf16Map {
         self.data.as_slice()
     }
 
-    /// The map's values (without the slack), for a kernel that writes them in place.
-    pub(super) fn map_values_mut(&mut self) -> &mut [u16] {
-        let len = self.batch * self.hp() * self.wp() * self.c;
-        &mut self.data.as_mut_slice()[..len]
-    }
-
     /// (batch, h, w, channels, border): the geometry of the f32 map it stands for.
     pub fn geometry(&self) -> (usize, usize, usize, usize, usize) {
         (self.batch, self.h, self.w, self.c, self.pad)
@@ -158,18 +152,6 @@ impl Bf16Map {
     fn wp(&self) -> usize {
         self.w + 2 * self.pad
     }
-}
-
-/// The rows of `map` (`row_len` values each) to zip with the `n` rows of the f32 map it
-/// rounds, or `n` × `None` without one: for the passes that round while they write (depthwise,
-/// max-pool).
-pub(super) fn bf16_rows(map: Option<&mut Bf16Map>, row_len: usize, n: usize) -> Vec<Option<&mut [u16]>> {
-    let mut rows: Vec<Option<&mut [u16]>> = match map {
-        Some(m) => m.map_values_mut().chunks_mut(row_len).map(Some).collect(),
-        None => Vec::new(),
-    };
-    rows.resize_with(n, || None);
-    rows
 }
 
 /// Which maps a bf16 conv writes: the f32 output, its bf16 rounding (the next bf16 conv's
@@ -191,18 +173,18 @@ impl Bf16Outputs {
         }
     }
 
-    fn f32(self) -> bool {
+    pub(super) fn f32(self) -> bool {
         self != Self::Bf16
     }
 
-    fn bf16(self) -> bool {
+    pub(super) fn bf16(self) -> bool {
         self != Self::F32
     }
 }
 
 simd_fn! {
     /// `dst[i] = bf16(src[i])`, round to nearest even.
-    pub(super) fn round_to_bf16(dst: &mut [u16], src: &[f32]) {
+    fn round_to_bf16(dst: &mut [u16], src: &[f32]) {
         for (d, s) in dst.iter_mut().zip(src) {
             *d = f32_to_bf16(*s);
         }
