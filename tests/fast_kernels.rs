@@ -18,7 +18,7 @@ use surgscene::model::extractor::ConvBackend;
 use surgscene::model::init::init_model;
 use surgscene::model::extractor::Precision;
 use surgscene::model::kernels::amx::{self, bf16_to_f32, f32_to_bf16};
-use surgscene::model::kernels::{pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+use surgscene::model::kernels::{conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
 
 const TOL: f32 = 1e-4;
 
@@ -64,6 +64,7 @@ fn border_max(p: &PaddedNhwc) -> f32 {
     m
 }
 
+#[derive(Debug)]
 struct Case {
     batch: usize,
     cin: usize,
@@ -358,6 +359,61 @@ fn bf16_conv_equals_f32_conv_of_rounded_operands() {
         Case { batch: 1, cin: 256, cout: 272, h: 4, w: 18, k: 3, stride: 1, pad: 1 },
     ];
     check_conv_cases(&cases, round_bf16, 1e-5, true);
+}
+
+/// The paper crop variant's bf16 unit in row bands (`conv_smoothed`) against the two passes it
+/// replaces (the bf16 conv's f32 map, then the depthwise): the same values, bit for bit, in
+/// every map asked for. Shapes: several strips and bands per image (200 wide: bands of 8 rows),
+/// maps narrower than a tile (more rows of slack), both segment plans, the 3-channel stem.
+#[test]
+fn smoothed_bf16_unit_equals_conv_then_depthwise() {
+    if !amx_or_refusal() {
+        return;
+    }
+    let cases = [
+        Case { batch: 1, cin: 16, cout: 64, h: 40, w: 200, k: 3, stride: 1, pad: 1 },
+        Case { batch: 3, cin: 32, cout: 32, h: 9, w: 5, k: 3, stride: 1, pad: 1 },
+        Case { batch: 2, cin: 3, cout: 16, h: 37, w: 21, k: 3, stride: 1, pad: 1 },
+        Case { batch: 2, cin: 32, cout: 64, h: 35, w: 41, k: 3, stride: 2, pad: 1 },
+        Case { batch: 1, cin: 32, cout: 48, h: 34, w: 30, k: 1, stride: 2, pad: 0 },
+    ];
+    for c in cases {
+        let name = format!("{c:?}");
+        let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), 1).unwrap();
+        let xb = Bf16Map::from_f32(&x);
+        let mut conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), None, c.stride, c.pad).unwrap();
+        conv.enable_bf16().unwrap();
+        let dw = DepthwiseWeights::from_kernel(&rand(&[c.cout, 1, 3, 3]), &rand(&[c.cout])).unwrap();
+        let (oh, ow) = conv.out_size(c.h, c.w).unwrap();
+        let res = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cout, oh, ow]), 1).unwrap();
+        for ep in [Epilogue { residual: Some(&res), relu: true }, Epilogue::default()] {
+            let y = conv.forward_bf16(&xb, Epilogue::default(), 1).unwrap();
+            let (want, want16) = dw.forward_to(&y, ep, 1, Bf16Outputs::Both).unwrap();
+            let (want, want16) = (want.unwrap(), want16.unwrap());
+            for outputs in [Bf16Outputs::Both, Bf16Outputs::F32, Bf16Outputs::Bf16] {
+                let (got, got16) = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &xb, ep, 1, outputs).unwrap();
+                assert_eq!(got.is_some(), outputs != Bf16Outputs::Bf16, "{name}");
+                assert_eq!(got16.is_some(), outputs != Bf16Outputs::F32, "{name}");
+                if let Some(got) = got {
+                    assert!(got.data == want.data, "{name} {outputs:?}: f32 map differs");
+                }
+                if let Some(got16) = got16 {
+                    assert!(got16.values() == want16.values(), "{name} {outputs:?}: bf16 map differs");
+                }
+            }
+        }
+    }
+    // A depthwise kernel for other channels than the conv's, or a residual of another shape.
+    let x = Bf16Map::from_f32(&PaddedNhwc::zeros(1, 8, 8, 16, 1));
+    let mut conv = ConvWeights::from_oihw(&rand(&[32, 16, 3, 3]), None, 1, 1).unwrap();
+    conv.enable_bf16().unwrap();
+    let dw = DepthwiseWeights::from_kernel(&rand(&[16, 1, 3, 3]), &rand(&[16])).unwrap();
+    let e = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &x, Epilogue::default(), 1, Bf16Outputs::Both).err().expect("a channel mismatch").to_string();
+    assert!(e.contains("channels"), "{e}");
+    let dw = DepthwiseWeights::from_kernel(&rand(&[32, 1, 3, 3]), &rand(&[32])).unwrap();
+    let bad = PaddedNhwc::zeros(1, 7, 8, 32, 1);
+    let e = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &x, Epilogue { residual: Some(&bad), relu: false }, 1, Bf16Outputs::Both).err().expect("a residual mismatch").to_string();
+    assert!(e.contains("residual"), "{e}");
 }
 
 #[test]

@@ -7,7 +7,7 @@ use candle_core::{bail, Device, Result, Tensor};
 use super::cifar_resnet::{BasicBlock, CifarResNet18};
 use super::conv_bn::ConvBn;
 use super::imagenet_resnet::ImageNetResNet18;
-use crate::model::kernels::{pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+use crate::model::kernels::{conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
 
 /// Conv → [CBS depthwise] → + bias, with the epilogue after the last linear op.
 struct FastUnit {
@@ -39,11 +39,12 @@ impl FastUnit {
                 Ok(Act { f32, bf16 })
             }
             (None, None) => Ok(Act::from_f32(self.conv.forward(x.f32()?, ep, out_pad)?, want)),
-            (Some(dw), _) => {
-                let y = match xb {
-                    Some(xb) => self.conv.forward_bf16(xb, Epilogue::default(), 1)?,
-                    None => self.conv.forward(x.f32()?, Epilogue::default(), 1)?,
-                };
+            (Some(dw), Some(xb)) => {
+                let (f32, bf16) = conv_smoothed::forward_bf16_smoothed(&self.conv, dw, xb, ep, out_pad, Bf16Outputs::new(want.f32, want.bf16))?;
+                Ok(Act { f32, bf16 })
+            }
+            (Some(dw), None) => {
+                let y = self.conv.forward(x.f32()?, Epilogue::default(), 1)?;
                 let (f32, bf16) = dw.forward_to(&y, ep, out_pad, Bf16Outputs::new(want.f32, want.bf16))?;
                 Ok(Act { f32, bf16 })
             }

@@ -302,15 +302,37 @@ impl ConvWeights {
     }
 
     fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, plan: &SegmentPlan, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
+        let threads = rayon::current_num_threads().max(1);
+        plan.tasks(4 * threads).into_par_iter().for_each(|segs| {
+            // SAFETY: the plan's tasks write disjoint pixels of both maps (`SegmentPlan::tasks`),
+            // whose interiors `dst` / `dst16` point at; `tiles` was made by `enable_bf16`, which
+            // checked AMX.
+            unsafe { self.run_segments(tiles, x, ep, plan.rows, segs, dst, dst16) }
+        });
+    }
+
+    /// The bf16 weight tiles, or an error naming what is missing.
+    pub(super) fn bf16_tiles(&self) -> Result<&Bf16Tiles> {
+        self.bf16.as_ref().ok_or_else(|| candle_core::Error::Msg("bf16 convolution: call enable_bf16 first".into()))
+    }
+
+    /// The segments `segs` (an even number, or all of a plan's last ones) on this thread, into
+    /// `dst` / `dst16` at each segment's output offset.
+    ///
+    /// # Safety
+    /// AMX is available (`tiles` came from `enable_bf16`); `x` is the map the segments were
+    /// planned for; every output offset of every segment (`o .. o + (rows - 1)·cout + cout`) lies
+    /// inside the memory `dst` / `dst16` address, and no other thread writes those pixels now.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn run_segments(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, m_rows: usize, segs: &[Segment], dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
         let (cout, s, k) = (self.cout, self.stride, self.k);
-        let m_rows = plan.rows;
         let n_tiles = cout / N_TILE;
         let k_tiles = tiles.k_tiles(k);
         let chunks = tiles.chunks;
         // Byte strides: between the A rows of neighbouring output pixels, and between kernel rows.
         let a_stride = s * self.cin * 2;
         let dy_step = x.wp() * self.cin;
-        let xin = x.data.as_ptr() as usize;
+        let xin = x.data.as_ptr();
         let bias = self.bias.as_deref();
 
         let mut cfg = TileConfig::new();
@@ -319,71 +341,66 @@ impl ConvWeights {
         }
         cfg.set(4, m_rows, K_CHUNK * 2).set(5, m_rows, K_CHUNK * 2).set(6, K_CHUNK / 2, N_TILE * 4).set(7, K_CHUNK / 2, N_TILE * 4);
 
-        let threads = rayon::current_num_threads().max(1);
         let pixels_outer = n_tiles * k_tiles * B_TILE_LEN * 2 <= B_RESIDENT_BYTES;
-        plan.tasks(4 * threads).into_par_iter().for_each(|segs| {
-            let mut acc = AccTiles([0f32; 4 * M_TILE * N_TILE]);
-            // This task's work units in order: (first of its two N tiles, its segment pair).
-            let items: Vec<(usize, &[Segment])> = if pixels_outer {
-                segs.chunks(2).flat_map(|p| (0..n_tiles).step_by(2).map(move |nt| (nt, p))).collect()
-            } else {
-                (0..n_tiles).step_by(2).flat_map(|nt| segs.chunks(2).map(move |p| (nt, p))).collect()
-            };
-            let steps = k * chunks;
-            // SAFETY: AMX is available (checked in `enable_bf16`, which made `tiles`). A reads
-            // stay inside `x.data`: a run starts at a pixel of the map (an output pixel's window,
-            // or in the flat plan a border pixel between two rows' windows) and reads at most
-            // `chunks·32 ≤ k·Cin + 31` values, within the map or its 32-value slack. B reads are
-            // within `tiles`. Tile stores go to `acc`.
-            unsafe {
-                amx::load_config(&cfg);
-                for (w, &(nt, pair)) in items.iter().enumerate() {
-                    let two_n = nt + 1 < n_tiles;
-                    let b0 = tiles.tiles.as_ptr().add(nt * k_tiles * B_TILE_LEN);
-                    let b1 = b0.add(k_tiles * B_TILE_LEN);
-                    let two_m = pair.len() == 2;
-                    let a0 = (xin as *const u16).add(pair[0].a);
-                    let a1 = (xin as *const u16).add(pair[pair.len() - 1].a);
-                    // While this unit's tiles multiply, pull in the lines the next unit's
-                    // epilogue reads (residual) and writes (outputs), a few per K step: its
-                    // loads and stores then hit cache instead of stalling after the K loop.
-                    let next = items.get(w + 1).map(|&(nnt, np)| TileLines::new(nnt, np, n_tiles, m_rows, cout));
-                    let n_lines = next.as_ref().map_or(0, |l| l.rows());
-                    amx::zero_accumulators();
-                    let mut t = 0;
-                    for dy in 0..k {
-                        for j in 0..chunks {
-                            let ka = dy * dy_step + j * K_CHUNK;
-                            let kb = (dy * chunks + j) * B_TILE_LEN;
-                            amx::step(a0.add(ka), a1.add(ka), a_stride, b0.add(kb), b1.add(kb), two_m, two_n);
-                            if let Some(l) = &next {
-                                for r in t * n_lines / steps..(t + 1) * n_lines / steps {
-                                    l.prefetch(r, ep.residual.map(|rm| rm.data.as_ptr()), dst, dst16);
-                                }
+        let mut acc = AccTiles([0f32; 4 * M_TILE * N_TILE]);
+        // This call's work units in order: (first of its two N tiles, its segment pair).
+        let items: Vec<(usize, &[Segment])> = if pixels_outer {
+            segs.chunks(2).flat_map(|p| (0..n_tiles).step_by(2).map(move |nt| (nt, p))).collect()
+        } else {
+            (0..n_tiles).step_by(2).flat_map(|nt| segs.chunks(2).map(move |p| (nt, p))).collect()
+        };
+        let steps = k * chunks;
+        // SAFETY: AMX is available (this function's contract). A reads stay inside `x.data`: a
+        // run starts at a pixel of the map (an output pixel's window, or in the flat plan a
+        // border pixel between two rows' windows) and reads at most `chunks·32 ≤ k·Cin + 31`
+        // values, within the map or its 32-value slack. B reads are within `tiles`. Tile stores
+        // go to `acc`.
+        unsafe {
+            amx::load_config(&cfg);
+            for (w, &(nt, pair)) in items.iter().enumerate() {
+                let two_n = nt + 1 < n_tiles;
+                let b0 = tiles.tiles.as_ptr().add(nt * k_tiles * B_TILE_LEN);
+                let b1 = b0.add(k_tiles * B_TILE_LEN);
+                let two_m = pair.len() == 2;
+                let a0 = xin.add(pair[0].a);
+                let a1 = xin.add(pair[pair.len() - 1].a);
+                // While this unit's tiles multiply, pull in the lines the next unit's
+                // epilogue reads (residual) and writes (outputs), a few per K step: its
+                // loads and stores then hit cache instead of stalling after the K loop.
+                let next = items.get(w + 1).map(|&(nnt, np)| TileLines::new(nnt, np, n_tiles, m_rows, cout));
+                let n_lines = next.as_ref().map_or(0, |l| l.rows());
+                amx::zero_accumulators();
+                let mut t = 0;
+                for dy in 0..k {
+                    for j in 0..chunks {
+                        let ka = dy * dy_step + j * K_CHUNK;
+                        let kb = (dy * chunks + j) * B_TILE_LEN;
+                        amx::step(a0.add(ka), a1.add(ka), a_stride, b0.add(kb), b1.add(kb), two_m, two_n);
+                        if let Some(l) = &next {
+                            for r in t * n_lines / steps..(t + 1) * n_lines / steps {
+                                l.prefetch(r, ep.residual.map(|rm| rm.data.as_ptr()), dst, dst16);
                             }
-                            t += 1;
                         }
-                    }
-                    amx::store_accumulators(acc.0.as_mut_ptr());
-                    for (si, &Segment { o, .. }) in pair.iter().enumerate() {
-                        for q in 0..if two_n { 2 } else { 1 } {
-                            let n0 = (nt + q) * N_TILE;
-                            let len = (m_rows - 1) * cout + N_TILE;
-                            // SAFETY: this task owns the pixels of its segments, in both
-                            // output maps (same layout): a segment that overlaps another
-                            // is in the same task (`SegmentPlan::tasks`); the slices cover
-                            // pixels o.. of this segment only.
-                            let d = dst.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len));
-                            let d16 = dst16.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len));
-                            let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
-                            let t = si * 2 + q;
-                            store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
-                        }
+                        t += 1;
                     }
                 }
-                amx::release();
+                amx::store_accumulators(acc.0.as_mut_ptr());
+                for (si, &Segment { o, .. }) in pair.iter().enumerate() {
+                    for q in 0..if two_n { 2 } else { 1 } {
+                        let n0 = (nt + q) * N_TILE;
+                        let len = (m_rows - 1) * cout + N_TILE;
+                        // SAFETY: the pixels o.. of this segment are this call's alone and
+                        // inside the maps (this function's contract).
+                        let d = dst.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len));
+                        let d16 = dst16.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len));
+                        let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
+                        let t = si * 2 + q;
+                        store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
+                    }
+                }
             }
-        });
+            amx::release();
+        }
     }
 }
 
@@ -445,9 +462,9 @@ fn prefetch_write(p: *const u8) {
 /// A run of `SegmentPlan::rows` output pixels computed as one A tile: where its A rows start
 /// (bf16 elements, kernel row 0) and its first output value.
 #[derive(Clone, Copy, Debug)]
-struct Segment {
+pub(super) struct Segment {
     a: usize,
-    o: usize,
+    pub(super) o: usize,
     /// Moved back to end at its run's end, so it recomputes some pixels of the segment before
     /// it: the two must be written by the same task.
     tied: bool,
@@ -465,14 +482,14 @@ struct Segment {
 ///   its first to its last interior pixel, cut into 16-pixel segments; the side-border pixels
 ///   in between get junk, zeroed afterwards (`zero_side_columns`). The 20-pixel rows of
 ///   640×512's last stage then cost 22/32 of the row plan's tiles.
-struct SegmentPlan {
-    segments: Vec<Segment>,
-    rows: usize,
+pub(super) struct SegmentPlan {
+    pub(super) segments: Vec<Segment>,
+    pub(super) rows: usize,
     flat: bool,
 }
 
 impl SegmentPlan {
-    fn new(conv: &ConvWeights, x: &Bf16Map, (oh, ow, op): (usize, usize, usize)) -> Self {
+    pub(super) fn new(conv: &ConvWeights, x: &Bf16Map, (oh, ow, op): (usize, usize, usize)) -> Self {
         let (cin, cout, s) = (conv.cin, conv.cout, conv.stride);
         let off = x.pad - conv.padding;
         let (ohp, owp) = (oh + 2 * op, ow + 2 * op);

@@ -70,12 +70,9 @@ impl DepthwiseWeights {
             let (b, oy) = (r / h, r % h);
             let src = [0, 1, 2].map(|dy| x.offset(b, oy + dy + x.pad - 1, x.pad - 1));
             let o = ((b * ohp + oy + out_pad) * owp + out_pad) * c;
-            let res = ep.residual.map(|rm| &rm.data[o..o + w * c]);
             // SAFETY: the interior of output row (b, oy), in both maps (same layout), is this
-            // task's alone and lies inside them; `depthwise_row` writes all of it.
-            let row = dst.map(|d| unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<f32>>(), w * c) });
-            let row16 = dst16.map(|d| unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<u16>>(), w * c) });
-            depthwise_row(row, row16, &x.data, src, &self.taps, &self.bias, res, ep.relu, c);
+            // task's alone and lies inside them.
+            unsafe { self.write_row(&x.data, src, ep, w, o, dst, dst16) };
         });
         // SAFETY: every interior row was written above.
         let out = out.map(|u| unsafe { PaddedNhwc::assume_filled(u, batch, h, w, c, out_pad) });
@@ -84,76 +81,132 @@ impl DepthwiseWeights {
     }
 }
 
+impl DepthwiseWeights {
+    /// One output row of `w` pixels from `x`, whose input rows `oy - 1 ..= oy + 1` (column -1
+    /// on) start at `src`: into `dst` / `dst16` (each where given) at offset `o`, where the
+    /// residual is read too. `x` is a padded map's values, or a band of its rows
+    /// (`conv_smoothed`).
+    ///
+    /// # Safety
+    /// The `w · c` values from `o` are inside the memory `dst` / `dst16` address, and no other
+    /// thread touches them now.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn write_row(&self, x: &[f32], src: [usize; 3], ep: Epilogue, w: usize, o: usize, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
+        let c = self.c;
+        let res = ep.residual.map(|rm| &rm.data[o..o + w * c]);
+        // SAFETY: in bounds and this call's alone (the contract).
+        let row = dst.map(|d| unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<f32>>(), w * c) });
+        let row16 = dst16.map(|d| unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<u16>>(), w * c) });
+        depthwise_row(row, row16, x, src, &self.taps, &self.bias, res, ep.relu, c);
+    }
+}
+
 simd_fn! {
-    /// One output row: `src[dy]` is where input row `oy + dy - 1`, column -1 starts. Channel
-    /// runs of 16 (then 8, then 1) outer, so a run's nine taps and bias stay in registers while
-    /// the row's pixels pass; per value `bias (+ residual)`, then the nine taps fused
-    /// multiply-added row by row, then ReLU — the order of the f32 reference.
+    /// One output row: `src[dy]` is where input row `oy + dy - 1`, column -1 starts. Pixels
+    /// outer, runs of 16 channels (then 8, then 1) inner, so the residual, the input rows and
+    /// the outputs are walked in address order (channel runs outer strided them by the pixel
+    /// and stalled on the residual, `perf`, log entry 28). Per value `bias (+ residual)`, then
+    /// the nine taps fused multiply-added row by row, then ReLU: the order of the f32 reference.
     #[allow(clippy::too_many_arguments)]
     fn depthwise_row(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, x: &[f32], src: [usize; 3], taps: &[f32], bias: &[f32], res: Option<&[f32]>, relu: bool, c: usize) {
-        let mut row = RowOut { dst, dst16 };
-        let mut c0 = 0;
-        while c0 + 16 <= c {
-            channel_run::<16>(&mut row, x, src, taps, bias, res, relu, c, c0);
-            c0 += 16;
-        }
-        if c0 + 8 <= c {
-            channel_run::<8>(&mut row, x, src, taps, bias, res, relu, c, c0);
-            c0 += 8;
-        }
-        while c0 < c {
-            channel_run::<1>(&mut row, x, src, taps, bias, res, relu, c, c0);
-            c0 += 1;
+        let w = dst.as_ref().map_or_else(|| dst16.as_ref().map_or(0, |d| d.len()), |d| d.len()) / c;
+        // Every read and write below is in bounds: checked here once per row, so the loops
+        // index without checks.
+        assert!(src.iter().all(|&s| s + (w + 2) * c <= x.len()), "depthwise: input rows too short");
+        assert!(taps.len() >= 9 * c && bias.len() >= c && res.is_none_or(|r| r.len() >= w * c));
+        assert!(dst.as_ref().is_none_or(|d| d.len() >= w * c) && dst16.as_ref().is_none_or(|d| d.len() >= w * c));
+        let k = Kernel {
+            x: src.map(|s| x[s..].as_ptr()),
+            taps: taps.as_ptr(),
+            bias: bias.as_ptr(),
+            res: res.map(|r| r.as_ptr()),
+            dst: dst.map(|d| d.as_mut_ptr().cast::<f32>()),
+            dst16: dst16.map(|d| d.as_mut_ptr().cast::<u16>()),
+            relu,
+            c,
+        };
+        for ox in 0..w {
+            let mut c0 = 0;
+            // SAFETY: pixel ox < w and channels c0 + N ≤ c: inside the bounds asserted above.
+            unsafe {
+                while c0 + 16 <= c {
+                    k.run::<16>(ox, c0);
+                    c0 += 16;
+                }
+                if c0 + 8 <= c {
+                    k.run::<8>(ox, c0);
+                    c0 += 8;
+                }
+                while c0 < c {
+                    k.run::<1>(ox, c0);
+                    c0 += 1;
+                }
+            }
         }
     }
 }
 
-/// The destinations of one output row: its f32 values, their bf16 rounding, or both.
-struct RowOut<'a> {
-    dst: Option<&'a mut [MaybeUninit<f32>]>,
-    dst16: Option<&'a mut [MaybeUninit<u16>]>,
+/// One row's operands and destinations, as pointers whose bounds `depthwise_row` checked.
+struct Kernel {
+    /// Input rows `oy - 1 ..= oy + 1`, from column -1.
+    x: [*const f32; 3],
+    /// `[9, c]`, tap-major.
+    taps: *const f32,
+    bias: *const f32,
+    res: Option<*const f32>,
+    dst: Option<*mut f32>,
+    dst16: Option<*mut u16>,
+    relu: bool,
+    c: usize,
 }
 
-/// Channels `c0..c0 + N` of every pixel of the row (inlined into `depthwise_row`'s
-/// instruction-set variants, where `[f32; N]` is one vector register for N = 16).
-#[allow(clippy::too_many_arguments)]
+/// `N` values from `p + o`.
+///
+/// # Safety
+/// In bounds.
 #[inline(always)]
-fn channel_run<const N: usize>(row: &mut RowOut, x: &[f32], src: [usize; 3], taps: &[f32], bias: &[f32], res: Option<&[f32]>, relu: bool, c: usize, c0: usize) {
-    let lane = |s: &[f32], o: usize| -> [f32; N] { s[o..o + N].try_into().expect("N values") };
-    let t: [[f32; N]; 9] = std::array::from_fn(|k| lane(taps, k * c + c0));
-    let b = lane(bias, c0);
-    let w = row.dst.as_ref().map_or_else(|| row.dst16.as_ref().map_or(0, |d| d.len()), |d| d.len()) / c;
-    for ox in 0..w {
-        let mut v = b;
-        if let Some(r) = res {
-            let r = lane(r, ox * c + c0);
-            for i in 0..N {
-                v[i] += r[i];
-            }
-        }
-        for (dy, &s) in src.iter().enumerate() {
-            for dx in 0..3 {
-                let a = lane(x, s + (ox + dx) * c + c0);
-                let tap = &t[dy * 3 + dx];
+unsafe fn lane<const N: usize>(p: *const f32, o: usize) -> [f32; N] {
+    unsafe { p.add(o).cast::<[f32; N]>().read_unaligned() }
+}
+
+impl Kernel {
+    /// Channels `c0..c0 + N` of pixel `ox` (inlined into `depthwise_row`'s instruction-set
+    /// variants, where `[f32; N]` is one vector register for N = 16).
+    ///
+    /// # Safety
+    /// `ox` is a pixel of the row and `c0 + N ≤ c`.
+    #[inline(always)]
+    unsafe fn run<const N: usize>(&self, ox: usize, c0: usize) {
+        let c = self.c;
+        let o = ox * c + c0;
+        // SAFETY: within the bounds `depthwise_row` asserted (this function's contract).
+        unsafe {
+            let mut v = lane::<N>(self.bias, c0);
+            if let Some(r) = self.res {
+                let r = lane::<N>(r, o);
                 for i in 0..N {
-                    v[i] = a[i].mul_add(tap[i], v[i]);
+                    v[i] += r[i];
                 }
             }
-        }
-        if relu {
-            for vi in v.iter_mut() {
-                *vi = vi.max(0.0);
+            for (dy, &row) in self.x.iter().enumerate() {
+                for dx in 0..3 {
+                    let a = lane::<N>(row, (ox + dx) * c + c0);
+                    let tap = lane::<N>(self.taps, (dy * 3 + dx) * c + c0);
+                    for i in 0..N {
+                        v[i] = a[i].mul_add(tap[i], v[i]);
+                    }
+                }
             }
-        }
-        let o = ox * c + c0;
-        if let Some(d) = row.dst.as_deref_mut() {
-            for (d, vi) in d[o..o + N].iter_mut().zip(&v) {
-                d.write(*vi);
+            if self.relu {
+                for vi in v.iter_mut() {
+                    *vi = vi.max(0.0);
+                }
             }
-        }
-        if let Some(d) = row.dst16.as_deref_mut() {
-            for (d, vi) in d[o..o + N].iter_mut().zip(&v) {
-                d.write(f32_to_bf16(*vi));
+            if let Some(d) = self.dst {
+                d.add(o).cast::<[f32; N]>().write_unaligned(v);
+            }
+            if let Some(d) = self.dst16 {
+                d.add(o).cast::<[u16; N]>().write_unaligned(v.map(f32_to_bf16));
             }
         }
     }
