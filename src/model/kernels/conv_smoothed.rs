@@ -10,7 +10,8 @@
 //! recomputes a row its neighbouring strip also computes.
 //!
 //! Every value is computed as the two passes compute it (the same tiles per pixel, the same
-//! depthwise arithmetic), so the answers are bit-identical (`tests/fast_kernels.rs`).
+//! depthwise arithmetic), so the answers are bit-identical (`tests/fast_kernels.rs`). Six crops in
+//! bf16: 10–25 % faster than the two passes (docs/PERFORMANCE.md, log entry 29).
 
 use candle_core::{bail, Result};
 use rayon::prelude::*;
