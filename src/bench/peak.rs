@@ -58,6 +58,7 @@ pub fn measure_all(o: PeakOptions) -> Peaks {
 /// Run `kernel(iters)` (returning FLOPs done) on `threads` threads at once, after sizing
 /// `iters` so one call lasts about `trial`; best GFLOP/s of `trials` runs.
 fn parallel_rate(threads: usize, trial: Duration, trials: usize, kernel: fn(u64) -> f64) -> f64 {
+    let threads = threads.max(1);
     // Calibrate on one thread: grow the count until a call takes ≥ 5 ms.
     let mut iters = 1024u64;
     let per_iter = loop {
@@ -72,20 +73,25 @@ fn parallel_rate(threads: usize, trial: Duration, trials: usize, kernel: fn(u64)
     let iters = ((trial.as_secs_f64() / per_iter.max(1e-12)) as u64).max(1);
     let mut best = 0.0f64;
     for _ in 0..trials.max(1) {
-        let barrier = std::sync::Barrier::new(threads + 1);
+        // Each thread times its own run; the rate is all FLOPs over the span from the first
+        // start to the last end. (A clock started by this thread after the barrier read 141
+        // TFLOP/s once on a loaded host: the workers had finished before it was scheduled.)
+        let barrier = std::sync::Barrier::new(threads);
         let (flops, secs) = std::thread::scope(|s| {
             let handles: Vec<_> = (0..threads)
                 .map(|_| {
                     s.spawn(|| {
                         barrier.wait();
-                        kernel(iters)
+                        let start = Instant::now();
+                        let flops = kernel(iters);
+                        (flops, start, Instant::now())
                     })
                 })
                 .collect();
-            barrier.wait();
-            let t = Instant::now();
-            let flops: f64 = handles.into_iter().map(|h| h.join().expect("peak thread")).sum();
-            (flops, t.elapsed().as_secs_f64())
+            let runs: Vec<(f64, Instant, Instant)> = handles.into_iter().map(|h| h.join().expect("peak thread")).collect();
+            let first = runs.iter().map(|r| r.1).min().expect("at least one thread");
+            let last = runs.iter().map(|r| r.2).max().expect("at least one thread");
+            (runs.iter().map(|r| r.0).sum::<f64>(), (last - first).as_secs_f64())
         });
         best = best.max(flops / secs / 1e9);
     }

@@ -15,6 +15,8 @@
 //!   tile into a buffer that stays in cache (each tap row is one `copy_from_slice` of k·Cin
 //!   floats), one GEMM, then the epilogue writes into the padded output.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{bail, Result, Tensor};
 use rayon::prelude::*;
 
@@ -141,20 +143,29 @@ impl ConvWeights {
     }
 
     /// `act(conv(x) + bias + residual)` into a new map with `out_pad` zero border pixels.
+    /// Only the output's border is zeroed first: both paths write every interior value (a
+    /// zero-fill pass over a multi-MB map that does not fit in cache is as slow as a copy).
     pub fn forward(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
-        let mut out = self.output_for(x, ep, out_pad)?;
-        if self.uses_implicit(x, out_pad) {
-            self.forward_implicit(x, ep, &mut out);
+        let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
+        let geometry = (x.batch, oh, ow, self.cout, out_pad);
+        let mut out = PaddedNhwc::unfilled(x.batch, oh, ow, self.cout, out_pad);
+        let dst = SendPtr(out.ptr());
+        let implicit = self.uses_implicit(x, out_pad);
+        if implicit {
+            self.forward_implicit(x, ep, dst);
         } else {
-            self.forward_im2col(x, ep, &mut out);
+            self.forward_im2col(x, ep, dst, geometry);
+        }
+        // SAFETY: the implicit path wrote every flat position from the first interior pixel to
+        // the last (side borders between them included), the im2col path every interior pixel;
+        // `unfilled` zeroed the rest.
+        let mut out = unsafe { PaddedNhwc::assume_filled(out, x.batch, oh, ow, self.cout, out_pad) };
+        if implicit {
+            // The flat positions wrote junk on the side borders: the next conv reads them as
+            // padding.
+            out.zero_border();
         }
         Ok(out)
-    }
-
-    /// Check `x` and the residual against the weights and allocate the (zero) output map.
-    pub(super) fn output_for(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
-        let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
-        Ok(PaddedNhwc::zeros(x.batch, oh, ow, self.cout, out_pad))
     }
 
     /// The output size for an input of this geometry, once the input and the residual are
@@ -186,7 +197,9 @@ impl ConvWeights {
         m.div_ceil(tiles).max(1)
     }
 
-    fn forward_implicit(&self, x: &PaddedNhwc, ep: Epilogue, out: &mut PaddedNhwc) {
+    /// Into the output map (border 1, the input's geometry) at `dst`: every flat position from
+    /// its first interior pixel to its last.
+    fn forward_implicit(&self, x: &PaddedNhwc, ep: Epilogue, dst: SendPtr) {
         let (wp, cin, cout) = (x.wp(), self.cin, self.cout);
         // Flat padded positions m: the output of m goes to m + wp + 1, its tap row dy starts at
         // input position m + dy·wp. The last two positions would only be junk and read past
@@ -198,33 +211,37 @@ impl ConvWeights {
         let res = ep.residual.map(|r| &r.data[base..base + m_total * cout]);
         let xin = x.data.as_ptr() as usize;
         let w = self.w.as_ptr() as usize;
-        out.data[base..base + m_total * cout].par_chunks_mut(tile * cout).enumerate().for_each(|(t, dst)| {
+        (0..m_total.div_ceil(tile)).into_par_iter().for_each(|t| {
             let m0 = t * tile;
-            let rows = dst.len() / cout;
+            let rows = tile.min(m_total - m0);
+            let out = dst.at(base + m0 * cout);
             for dy in 0..3 {
                 // SAFETY: rows m0..m0+rows read input positions up to
                 // m_total - 1 + 2·wp + 2 = batch·hp·wp - 1 (in bounds); the weight rows
-                // dy·3·cin.. are in `w`; `dst` is this task's own slice.
+                // dy·3·cin.. are in `w`; output rows m0..m0+rows are this task's own, inside
+                // the map. The first GEMM writes them without reading (`accumulate` false).
                 // Transposed (outᵀ = Wᵀ·Xᵀ, see `gemm_nhwc`).
                 unsafe {
-                    gemm_nhwc(rows, cout, 3 * cin, dst.as_mut_ptr(), dy > 0, (xin as *const f32).add((m0 + dy * wp) * cin), cin, (w as *const f32).add(dy * 3 * cin * cout));
+                    gemm_nhwc(rows, cout, 3 * cin, out, dy > 0, (xin as *const f32).add((m0 + dy * wp) * cin), cin, (w as *const f32).add(dy * 3 * cin * cout));
                 }
             }
-            apply_in_place(dst, cout, bias, res.map(|r| &r[m0 * cout..(m0 + rows) * cout]), ep.relu);
+            // SAFETY: the GEMMs above wrote all of these values; this task's alone.
+            let out = unsafe { std::slice::from_raw_parts_mut(out, rows * cout) };
+            apply_in_place(out, cout, bias, res.map(|r| &r[m0 * cout..(m0 + rows) * cout]), ep.relu);
         });
-        out.zero_border();
     }
 
-    fn forward_im2col(&self, x: &PaddedNhwc, ep: Epilogue, out: &mut PaddedNhwc) {
-        let (oh, ow, cout, cin, k, s) = (out.h, out.w, self.cout, self.cin, self.k, self.stride);
+    /// Into the output map of `geometry` (batch, h, w, channels, border) at `dst`: every
+    /// interior pixel.
+    fn forward_im2col(&self, x: &PaddedNhwc, ep: Epilogue, dst: SendPtr, (_, oh, ow, cout, op): (usize, usize, usize, usize, usize)) {
+        let (cin, k, s) = (self.cin, self.k, self.stride);
         let kk = self.kk();
         let m_total = x.batch * oh * ow;
         let tile = Self::tile_rows(m_total);
         let off = x.pad - self.padding;
         let run = k * cin;
         let bias = self.bias.as_deref();
-        let (ohp, owp, op) = (out.hp(), out.wp(), out.pad);
-        let dst = SendPtr(out.data.as_mut_ptr());
+        let (ohp, owp) = (oh + 2 * op, ow + 2 * op);
         let n_tiles = m_total.div_ceil(tile);
         (0..n_tiles).into_par_iter().for_each_init(
             || (Vec::<f32>::new(), Vec::<f32>::new()),
@@ -252,8 +269,8 @@ impl ConvWeights {
                     let (b, oy, ox) = (m / (oh * ow), (m / ow) % oh, m % ow);
                     let len = (ow - ox).min(rows - r);
                     let o = ((b * ohp + oy + op) * owp + ox + op) * cout;
-                    // SAFETY: pixels (b, oy, ox..ox+len) belong to this tile only.
-                    let dst = unsafe { std::slice::from_raw_parts_mut(dst.at(o), len * cout) };
+                    // SAFETY: pixels (b, oy, ox..ox+len) belong to this tile only, inside the map.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(dst.at(o).cast::<MaybeUninit<f32>>(), len * cout) };
                     let res = ep.residual.map(|rm| &rm.data[o..o + len * cout]);
                     apply_into(dst, &acc[r * cout..(r + len) * cout], bias, res, ep.relu);
                     r += len;

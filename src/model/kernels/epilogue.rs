@@ -2,6 +2,8 @@
 //! Applied to a tile right after its GEMM, while it is still in cache, instead of as three
 //! passes over the whole map.
 
+use std::mem::MaybeUninit;
+
 use super::simd::simd_fn;
 
 /// The optional parts of the epilogue; the bias belongs to the weights.
@@ -37,25 +39,23 @@ simd_fn! {
 
 simd_fn! {
     /// One pixel run: `dst = act(acc + bias + res)` (the generic conv writes from a tile into
-    /// the padded output).
-    pub fn apply_into(dst: &mut [f32], acc: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, relu: bool) {
-        dst.copy_from_slice(acc);
-        let c = dst.len();
-        if let Some(b) = bias {
-            for px in dst.chunks_exact_mut(b.len()) {
-                for (v, b) in px.iter_mut().zip(b) {
-                    *v += *b;
+    /// the padded output, whose interior is not initialised before), in the order of
+    /// `apply_in_place`: + bias, + residual, then ReLU.
+    pub fn apply_into(dst: &mut [MaybeUninit<f32>], acc: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, relu: bool) {
+        let c = bias.map_or(dst.len(), <[f32]>::len);
+        for (i, (d, a)) in dst.chunks_mut(c).zip(acc.chunks(c)).enumerate() {
+            for (j, (d, &a)) in d.iter_mut().zip(a).enumerate() {
+                let mut v = a;
+                if let Some(b) = bias {
+                    v += b[j];
                 }
-            }
-        }
-        if let Some(r) = res {
-            for (v, r) in dst.iter_mut().zip(&r[..c]) {
-                *v += *r;
-            }
-        }
-        if relu {
-            for v in dst.iter_mut() {
-                *v = v.max(0.0);
+                if let Some(r) = res {
+                    v += r[i * c + j];
+                }
+                if relu {
+                    v = v.max(0.0);
+                }
+                d.write(v);
             }
         }
     }
