@@ -86,6 +86,10 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
                 let lo = plan.segments.partition_point(|s| s.o + span <= start);
                 let hi = plan.segments.partition_point(|s| s.o < end);
                 let base = image as isize + top * row_len as isize;
+                debug_assert!(
+                    plan.segments[lo..hi].iter().all(|s| s.o as isize >= base && (s.o + span) as isize <= base + scratch.len() as isize),
+                    "a chosen segment writes outside the scratch"
+                );
                 let window = SendPtr(scratch.as_mut_ptr().wrapping_offset(-base));
                 // SAFETY: `tiles` came from `enable_bf16` (AMX checked); the chosen segments
                 // write within `margin` rows of rows first .. last, all inside the scratch
