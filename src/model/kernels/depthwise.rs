@@ -79,9 +79,7 @@ impl DepthwiseWeights {
         let out16 = out16.map(|u| unsafe { Bf16Map::assume_filled(u, batch, h, w, c, out_pad) });
         Ok((out, out16))
     }
-}
 
-impl DepthwiseWeights {
     /// One output row of `w` pixels from `x`, whose input rows `oy - 1 ..= oy + 1` (column -1
     /// on) start at `src`: into `dst` / `dst16` (each where given) at offset `o`, where the
     /// residual is read too. `x` is a padded map's values, or a band of its rows

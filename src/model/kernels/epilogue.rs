@@ -42,20 +42,26 @@ simd_fn! {
     /// the padded output, whose interior is not initialised before), in the order of
     /// `apply_in_place`: + bias, + residual, then ReLU.
     pub fn apply_into(dst: &mut [MaybeUninit<f32>], acc: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, relu: bool) {
-        let c = bias.map_or(dst.len(), <[f32]>::len);
+        assert!(acc.len() >= dst.len() && res.is_none_or(|r| r.len() >= dst.len()));
+        let act = |v: f32| if relu { v.max(0.0) } else { v };
+        // Pixel by pixel (the bias repeats per pixel); each arm one straight loop that the
+        // compiler vectorises.
+        let c = bias.map_or(dst.len(), <[f32]>::len).max(1);
         for (i, (d, a)) in dst.chunks_mut(c).zip(acc.chunks(c)).enumerate() {
-            for (j, (d, &a)) in d.iter_mut().zip(a).enumerate() {
-                let mut v = a;
-                if let Some(b) = bias {
-                    v += b[j];
-                }
-                if let Some(r) = res {
-                    v += r[i * c + j];
-                }
-                if relu {
-                    v = v.max(0.0);
-                }
-                d.write(v);
+            let r = res.map(|r| &r[i * c..i * c + d.len()]);
+            match (bias, r) {
+                (Some(b), Some(r)) => d.iter_mut().zip(a).zip(b).zip(r).for_each(|(((d, &a), &b), &r)| {
+                    d.write(act(a + b + r));
+                }),
+                (Some(b), None) => d.iter_mut().zip(a).zip(b).for_each(|((d, &a), &b)| {
+                    d.write(act(a + b));
+                }),
+                (None, Some(r)) => d.iter_mut().zip(a).zip(r).for_each(|((d, &a), &r)| {
+                    d.write(act(a + r));
+                }),
+                (None, None) => d.iter_mut().zip(a).for_each(|(d, &a)| {
+                    d.write(act(a));
+                }),
             }
         }
     }
