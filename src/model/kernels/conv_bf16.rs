@@ -272,7 +272,7 @@ impl ConvWeights {
     /// [`forward_bf16`](Self::forward_bf16) writing the maps `outputs` names; the bf16 one
     /// equals `Bf16Map::from_f32` of the f32 one, border and slack included.
     pub fn forward_bf16_to(&self, xb: &Bf16Map, ep: Epilogue, out_pad: usize, outputs: Bf16Outputs) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
-        let Some(tiles) = &self.bf16 else { bail!("bf16 convolution: call enable_bf16 first") };
+        let tiles = self.bf16_tiles()?;
         let (batch, h, w, c, pad) = xb.geometry();
         let (oh, ow) = self.check_output(batch, h, w, c, pad, ep, out_pad)?;
         let cout = self.cout;
