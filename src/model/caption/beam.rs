@@ -99,6 +99,20 @@ pub fn check_args(vocab: usize, beam_size: usize, max_steps: usize) -> Result<()
 
 /// The search itself over any [`StepDecoder`] whose rows start as one per sample.
 pub fn search(dec: &mut impl StepDecoder, v: usize, beam_size: usize, max_steps: usize, bos: u32, eos: u32) -> Result<Vec<(Vec<u32>, f32)>> {
+    search_steps(dec, v, beam_size, max_steps, bos, eos, true)
+}
+
+/// [`search`], or with `skip_finished` false the decoder run for every one of the `max_steps`
+/// as the reference does (the tests' check that skipping changes nothing).
+fn search_steps(
+    dec: &mut impl StepDecoder,
+    v: usize,
+    beam_size: usize,
+    max_steps: usize,
+    bos: u32,
+    eos: u32,
+    skip_finished: bool,
+) -> Result<Vec<(Vec<u32>, f32)>> {
     check_args(v, beam_size, max_steps)?;
     let samples = dec.rows();
     // Per decoding row (sample-major, `cur` beams per sample).
@@ -108,14 +122,19 @@ pub fn search(dec: &mut impl StepDecoder, v: usize, beam_size: usize, max_steps:
     let mut alive = vec![true; samples];
     let mut history: Vec<Vec<u32>> = vec![Vec::with_capacity(max_steps); samples];
     for t in 0..max_steps {
-        let logp = dec.step_log_probs(&words)?;
-        if logp.len() != samples * cur * v {
-            bail!("beam search: the decoder returned {} log-probabilities for {} rows of {v}", logp.len(), samples * cur);
-        }
         if t > 0 {
             for (a, &w) in alive.iter_mut().zip(&words) {
                 *a &= w != eos;
             }
+        }
+        // Once every beam has finished, the log-probabilities are never read again (a finished
+        // beam proposes token 0 at its unchanged score, whatever the decoder says), so the
+        // remaining steps are bookkeeping only: the same tokens and scores as running the
+        // decoder to `max_steps`, without its cost.
+        let decoding = !skip_finished || alive.iter().any(|&a| a);
+        let logp = if decoding { dec.step_log_probs(&words)? } else { Vec::new() };
+        if decoding && logp.len() != samples * cur * v {
+            bail!("beam search: the decoder returned {} log-probabilities for {} rows of {v}", logp.len(), samples * cur);
         }
         let rows = samples * beam_size;
         let (mut parents, mut next_words, mut next_scores, mut next_alive, mut next_history) =
@@ -143,7 +162,9 @@ pub fn search(dec: &mut impl StepDecoder, v: usize, beam_size: usize, max_steps:
                 next_history.push(h);
             }
         }
-        dec.select_rows(&parents)?;
+        if decoding {
+            dec.select_rows(&parents)?;
+        }
         words = next_words;
         scores = next_scores;
         alive = next_alive;
@@ -168,6 +189,70 @@ mod tests {
         let c = [0.5f32, 1.0, -2.0, 1.0, 0.5, 1.0];
         assert_eq!(top_k(&c, 4), vec![1, 3, 5, 0]);
         assert_eq!(top_k(&c, 10).len(), 6);
+    }
+
+    /// A decoder whose log-probabilities depend on each row's whole history (a running
+    /// hash), with `<eos>` likelier every step at a rate of the test's choosing: beams end at
+    /// different steps, some searches end early and some run to the end.
+    struct HashDecoder {
+        v: usize,
+        eos: u32,
+        /// How much likelier `<eos>` gets per step (0: never more than any word).
+        eos_rate: f32,
+        rows: Vec<u64>,
+        t: usize,
+        calls: usize,
+    }
+
+    impl StepDecoder for HashDecoder {
+        fn rows(&self) -> usize {
+            self.rows.len()
+        }
+
+        fn step_log_probs(&mut self, tokens: &[u32]) -> Result<Vec<f32>> {
+            self.calls += 1;
+            self.t += 1;
+            let mut out = Vec::with_capacity(tokens.len() * self.v);
+            for (h, &w) in self.rows.iter_mut().zip(tokens) {
+                *h = (*h ^ u64::from(w)).wrapping_mul(0x9e37_79b9_7f4a_7c15).rotate_left(17);
+                let logits: Vec<f32> = (0..self.v as u64)
+                    .map(|i| {
+                        let r = (*h ^ i).wrapping_mul(0xbf58_476d_1ce4_e5b9) >> 40;
+                        let eos_bonus = if i == u64::from(self.eos) { self.eos_rate * self.t as f32 } else { 0.0 };
+                        r as f32 / (1u64 << 24) as f32 * 3.0 + eos_bonus
+                    })
+                    .collect();
+                let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let log_sum = logits.iter().map(|l| (l - max).exp()).sum::<f32>().ln() + max;
+                out.extend(logits.iter().map(|l| l - log_sum));
+            }
+            Ok(out)
+        }
+
+        fn select_rows(&mut self, parents: &[u32]) -> Result<()> {
+            self.rows = parents.iter().map(|&p| self.rows[p as usize]).collect();
+            Ok(())
+        }
+    }
+
+    /// Skipping the decoder once every beam has finished gives the tokens and scores of
+    /// running it for all steps, and does skip steps.
+    #[test]
+    fn skipping_finished_steps_changes_no_answer() {
+        let (v, beam, max_steps, bos, eos) = (12, 4, 20, 1, 2);
+        let (mut skipped_some, mut ran_to_the_end) = (false, false);
+        for seed in 0..40u64 {
+            let samples = 1 + (seed % 3) as usize;
+            let fresh = || HashDecoder { v, eos, eos_rate: (seed % 4) as f32 * 0.2, rows: (0..samples as u64).map(|s| seed * 31 + s).collect(), t: 0, calls: 0 };
+            let (mut full, mut early) = (fresh(), fresh());
+            let want = search_steps(&mut full, v, beam, max_steps, bos, eos, false).unwrap();
+            let got = search(&mut early, v, beam, max_steps, bos, eos).unwrap();
+            assert_eq!(got, want, "seed {seed}");
+            assert_eq!(full.calls, max_steps);
+            skipped_some |= early.calls < max_steps;
+            ran_to_the_end |= early.calls == max_steps;
+        }
+        assert!(skipped_some && ran_to_the_end, "the cases should cover both ends (skipped {skipped_some}, full {ran_to_the_end})");
     }
 
     #[test]
