@@ -173,6 +173,12 @@ impl MtlModel {
     /// the candle head, `SURGSCENE_CAPTION=candle`, agrees to rounding). Each frame's
     /// `beam_search` timing is the shared search's.
     pub fn forward_batch(&self, frames: &[FrameRef<'_>]) -> Vec<Result<FrameOutput, ModelError>> {
+        // On a rayon worker throughout, so the passes' parallel loops never put this thread
+        // to sleep and wake it again (`in_pool`).
+        crate::model::kernels::in_pool(|| self.forward_batch_here(frames))
+    }
+
+    fn forward_batch_here(&self, frames: &[FrameRef<'_>]) -> Vec<Result<FrameOutput, ModelError>> {
         let encoded: Vec<Result<EncodedFrame, ModelError>> = frames.iter().map(|f| self.encode_frame(f)).collect();
         let ready: Vec<&EncodedFrame> = encoded.iter().filter_map(|e| e.as_ref().ok()).collect();
         let t = Instant::now();

@@ -214,6 +214,12 @@ impl FastResNet18 {
     /// once, by the conv that writes it where it can, and kept in f32 only where something
     /// reads it in f32 (`Act`).
     pub fn trunk(&self, x: &Tensor) -> Result<PaddedNhwc> {
+        // Every conv, pool and border pass is a parallel loop: from a worker (`in_pool`) they
+        // do not each put the calling thread to sleep.
+        crate::model::kernels::in_pool(|| self.trunk_here(x))
+    }
+
+    fn trunk_here(&self, x: &Tensor) -> Result<PaddedNhwc> {
         let stem_in = Want { f32: !self.stem.reads_bf16(), bf16: self.stem.reads_bf16() };
         let x = Act::from_f32(PaddedNhwc::from_nchw(x, self.stem.conv.padding)?, stem_in);
         let output = Want { f32: true, bf16: false };

@@ -14,9 +14,11 @@ pub mod depthwise;
 pub mod epilogue;
 pub mod nhwc;
 pub mod pool;
+mod threads;
 pub mod simd;
 
 pub use conv::ConvWeights;
+pub use threads::in_pool;
 pub use conv_bf16::{Bf16Map, Bf16Outputs};
 pub use depthwise::DepthwiseWeights;
 pub use epilogue::Epilogue;

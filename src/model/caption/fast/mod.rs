@@ -15,6 +15,7 @@ use candle_core::{Result, Tensor};
 
 use super::beam::{self, StepDecoder};
 use super::{decoder::MeshedDecoder, encoder::CaptionEncoder};
+use crate::model::kernels::in_pool;
 pub use decoder::{FastDecoder, FastDecoderState};
 pub use encoder::FastEncoder;
 
@@ -74,19 +75,6 @@ impl FastCaption {
         let mut all = a?;
         all.extend(b?);
         Ok(all)
-    }
-}
-
-/// Runs `f` on a rayon worker (when there are several threads and this is not one already),
-/// so the hundreds of small two-way splits of a beam search are cheap work-stealing joins
-/// rather than one hand-off from an outside thread each.
-fn in_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
-    if rayon::current_num_threads() > 1 && rayon::current_thread_index().is_none() {
-        let mut out = None;
-        rayon::scope(|_| out = Some(f()));
-        out.expect("rayon::scope ran its body")
-    } else {
-        f()
     }
 }
 
