@@ -11,6 +11,7 @@
 use candle_core::{bail, DType, Result, Tensor};
 
 use super::attention::attend_row;
+use super::team::PanelTeam;
 use super::ops::{add_gated, relu_in_place, values, zero_rows, Dense, Norm};
 use crate::model::caption::decoder::{DecoderLayer, MeshedDecoder, PAD};
 
@@ -205,6 +206,12 @@ impl FastDecoder {
     /// Same contract as `MeshedDecoder::step` (a `<pad>` token's row is zeroed and its key
     /// stays masked).
     pub fn step(&self, state: &mut FastDecoderState, tokens: &[u32]) -> Result<Vec<f32>> {
+        self.step_in(state, tokens, None)
+    }
+
+    /// [`Self::step`] with the large products' panels shared with a [`PanelTeam`]'s helper
+    /// (the same logits to the bit).
+    pub fn step_in(&self, state: &mut FastDecoderState, tokens: &[u32], team: Option<&PanelTeam>) -> Result<Vec<f32>> {
         let n = state.rows();
         if tokens.len() != n {
             bail!("caption decoder: {} tokens for {n} decoding rows", tokens.len());
@@ -237,7 +244,7 @@ impl FastDecoder {
         let mut scores = Vec::new();
         for (i, layer) in self.layers.iter().enumerate() {
             // Masked self-attention over this row's own history.
-            layer.self_qkv.forward(&x, n, &mut qkv);
+            layer.self_qkv.forward_in(&x, n, &mut qkv, team);
             state.self_qkv[i].push(std::mem::take(&mut qkv));
             let cache = &state.self_qkv[i];
             for (row, out) in att.chunks_exact_mut(d).enumerate() {
@@ -250,11 +257,11 @@ impl FastDecoder {
                 let bias = |j: usize| if state.pad[j][path[j] as usize] { f32::NEG_INFINITY } else { 0.0 };
                 attend_row(q, t + 1, kv, bias, self.heads, scale, &mut scores, out);
             }
-            layer.self_o.forward(&att, n, &mut o);
+            layer.self_o.forward_in(&att, n, &mut o, team);
             let mut s = x;
             layer.self_norm.add_apply(&mut s, &o, Some(&keep));
             // One cross-attention (shared weights) per encoder level, all levels in one GEMM.
-            layer.enc_q.forward(&s, n, &mut q2);
+            layer.enc_q.forward_in(&s, n, &mut q2, team);
             let enc_kv = &state.enc_kv[i];
             for l in 0..levels {
                 for row in 0..n {
@@ -266,7 +273,7 @@ impl FastDecoder {
                     attend_row(&q2[row * d..(row + 1) * d], r, kv, bias, self.heads, scale, &mut scores, out);
                 }
             }
-            layer.enc_o.forward(&att2, levels * n, &mut o);
+            layer.enc_o.forward_in(&att2, levels * n, &mut o, team);
             let mut mixed = vec![0f32; n * d];
             for (l, gate_fc) in layer.gates.iter().enumerate() {
                 let c = &mut o[l * n * d..(l + 1) * n * d];
@@ -275,22 +282,22 @@ impl FastDecoder {
                     cat[row * 2 * d..row * 2 * d + d].copy_from_slice(&s[row * d..(row + 1) * d]);
                     cat[row * 2 * d + d..(row + 1) * 2 * d].copy_from_slice(&c[row * d..(row + 1) * d]);
                 }
-                gate_fc.forward(&cat, n, &mut gate);
+                gate_fc.forward_in(&cat, n, &mut gate, team);
                 add_gated(&mut mixed, c, &gate);
             }
             for v in mixed.iter_mut() {
                 *v *= mix_scale;
             }
             zero_rows(&mut mixed, d, &keep);
-            layer.ff1.forward(&mixed, n, &mut f);
+            layer.ff1.forward_in(&mixed, n, &mut f, team);
             relu_in_place(&mut f);
-            layer.ff2.forward(&f, n, &mut o);
+            layer.ff2.forward_in(&f, n, &mut o, team);
             layer.ff_norm.add_apply(&mut mixed, &o, Some(&keep));
             x = mixed;
             s.clear();
         }
         let mut logits = Vec::new();
-        self.fc.forward(&x, n, &mut logits);
+        self.fc.forward_in(&x, n, &mut logits, team);
         Ok(logits)
     }
 }

@@ -10,6 +10,7 @@ pub mod decoder;
 pub mod encoder;
 pub mod ops;
 pub mod small_gemm;
+pub mod team;
 
 use candle_core::{Result, Tensor};
 
@@ -18,6 +19,7 @@ use super::{decoder::MeshedDecoder, encoder::CaptionEncoder};
 use crate::model::kernels::in_pool;
 pub use decoder::{FastDecoder, FastDecoderState};
 pub use encoder::FastEncoder;
+use team::PanelTeam;
 
 /// Which code runs the caption head at inference on the CPU.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -55,23 +57,24 @@ impl FastCaption {
     pub fn beam_search(&self, enc: &Tensor, enc_mask: &Tensor, beam_size: usize, max_steps: usize, bos: u32, eos: u32) -> Result<Vec<(Vec<u32>, f32)>> {
         let v = self.decoder.vocab_size();
         beam::check_args(v, beam_size, max_steps)?;
-        let search = |from: usize, len: usize| {
+        let search = |from: usize, len: usize, team: Option<&PanelTeam>| {
             let state = self.decoder.start(&enc.narrow(0, from, len)?, &enc_mask.narrow(0, from, len)?)?;
-            beam::search(&mut FastStepper { decoder: &self.decoder, state }, v, beam_size, max_steps, bos, eos)
+            beam::search(&mut FastStepper { decoder: &self.decoder, state, team }, v, beam_size, max_steps, bos, eos)
         };
         let samples = enc.dim(0)?;
-        // When the products split over the pool's threads, the search runs on a rayon worker.
-        // Otherwise several samples (a server batch) make two searches, one per thread —
-        // samples never interact, so each keeps its answer — and one sample runs on the
-        // caller's thread.
+        // When the large products split over the pool's two threads (the paper widths), the
+        // search runs on a rayon worker with the other one spinning beside it (`team`): a
+        // `rayon::join` per product paid a thread wake-up each time. Otherwise several samples
+        // (a server batch) make two searches, one per thread — samples never interact, so each
+        // keeps its answer — and one sample runs on the caller's thread.
         if self.decoder.splits() {
-            return in_pool(|| search(0, samples));
+            return in_pool(|| PanelTeam::run(|team| search(0, samples, Some(team))));
         }
         if samples < 2 || rayon::current_num_threads() < 2 {
-            return search(0, samples);
+            return search(0, samples, None);
         }
         let half = samples / 2;
-        let (a, b) = rayon::join(|| search(0, half), || search(half, samples - half));
+        let (a, b) = rayon::join(|| search(0, half, None), || search(half, samples - half, None));
         let mut all = a?;
         all.extend(b?);
         Ok(all)
@@ -81,6 +84,7 @@ impl FastCaption {
 struct FastStepper<'a> {
     decoder: &'a FastDecoder,
     state: FastDecoderState,
+    team: Option<&'a PanelTeam>,
 }
 
 impl StepDecoder for FastStepper<'_> {
@@ -89,7 +93,7 @@ impl StepDecoder for FastStepper<'_> {
     }
 
     fn step_log_probs(&mut self, tokens: &[u32]) -> Result<Vec<f32>> {
-        let mut logits = self.decoder.step(&mut self.state, tokens)?;
+        let mut logits = self.decoder.step_in(&mut self.state, tokens, self.team)?;
         ops::log_softmax_rows(&mut logits, self.decoder.vocab_size());
         Ok(logits)
     }

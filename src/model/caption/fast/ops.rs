@@ -7,6 +7,7 @@
 use candle_core::{DType, Result, Tensor};
 
 use super::small_gemm::PackedWeight;
+use super::team::PanelTeam;
 use crate::model::caption::layers::{LayerNorm, Linear, LN_EPS};
 use crate::model::kernels::simd::simd_fn;
 
@@ -105,11 +106,16 @@ impl Dense {
 
     /// `out = x W + b` for the `m` rows of `x` (`[m, k]`); `out` is resized to `[m, n]`.
     pub fn forward(&self, x: &[f32], m: usize, out: &mut Vec<f32>) {
+        self.forward_in(x, m, out, None)
+    }
+
+    /// [`Self::forward`], a packed weight's panels shared with a [`PanelTeam`]'s helper.
+    pub fn forward_in(&self, x: &[f32], m: usize, out: &mut Vec<f32>, team: Option<&PanelTeam>) {
         assert_eq!(x.len(), m * self.k, "fast caption: linear input is not [{m}, {}]", self.k);
         if let Some(p) = &self.packed {
             out.clear();
             out.resize(m * self.n, 0.0);
-            p.forward(x, m, self.bias.as_deref(), out);
+            p.forward_in(x, m, self.bias.as_deref(), out, team);
             return;
         }
         out.clear();

@@ -14,6 +14,8 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+use super::team::PanelTeam;
+
 /// Output columns per panel: four 16-lane registers.
 pub const PANEL: usize = 64;
 /// Rows kept in registers at once (6 × 4 accumulators + 4 weight registers ≤ 32).
@@ -86,9 +88,17 @@ impl PackedWeight {
     /// `out[m, n] = x[m, k] W + bias` (bias `[n]` or none). Only call when [`Self::available`].
     /// A weight of at least [`PARALLEL_MIN_WEIGHTS`] values, with several rayon threads, is
     /// split in two halves of its panels, one per thread (each streams half the weight); a
-    /// smaller one runs on the calling thread. Call it from inside the pool (see
-    /// `FastCaption::beam_search`): a join from outside costs a thread hand-off each time.
+    /// smaller one runs on the calling thread. Call it from inside the pool: a join from
+    /// outside costs a thread hand-off each time (the beam search uses [`Self::forward_in`]
+    /// with a team instead).
     pub fn forward(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32]) {
+        self.forward_in(x, m, bias, out, None)
+    }
+
+    /// [`Self::forward`], a weight that [`Self::splits`] shared between a [`PanelTeam`]'s
+    /// two threads (half the panels each) instead of a `rayon::join`. Each panel's arithmetic
+    /// is the same on either thread.
+    pub fn forward_in(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32], team: Option<&PanelTeam>) {
         assert!(Self::available(), "packed kernel needs AVX-512");
         assert_eq!(x.len(), m * self.k);
         assert_eq!(out.len(), m * self.n);
@@ -97,10 +107,12 @@ impl PackedWeight {
         }
         let panels = self.n.div_ceil(PANEL);
         let dst = OutPtr(out.as_mut_ptr());
-        // SAFETY (both arms): AVX-512 is available and the sizes are as the kernel expects
+        // SAFETY (all arms): AVX-512 is available and the sizes are as the kernel expects
         // (asserted above); the two halves write disjoint column ranges of `out`.
-        if self.splits() && rayon::current_num_threads() > 1 {
-            let half = panels / 2;
+        let half = panels / 2;
+        if let (true, Some(team)) = (self.splits(), team) {
+            team.split(2, |i| unsafe { self.panels(x, m, bias, dst, if i == 0 { 0..half } else { half..panels }) });
+        } else if self.splits() && rayon::current_num_threads() > 1 {
             rayon::join(|| unsafe { self.panels(x, m, bias, dst, 0..half) }, || unsafe { self.panels(x, m, bias, dst, half..panels) });
         } else {
             unsafe { self.panels(x, m, bias, dst, 0..panels) }
