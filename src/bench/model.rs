@@ -263,6 +263,9 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
         let serialise = t.elapsed().as_secs_f64() * 1e3;
         std::hint::black_box(&json);
         let total = t0.elapsed().as_secs_f64() * 1e3;
+        // Back to the pool the decoder draws from, as the server's frames go when dropped: the
+        // next decode then writes into a mapped buffer instead of a fresh zero-filled 4 MB.
+        crate::engine::model::FRAME_PIXELS.give(image.into_raw());
         if i < o.warmup {
             continue;
         }
