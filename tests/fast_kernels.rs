@@ -18,7 +18,7 @@ use surgscene::model::extractor::ConvBackend;
 use surgscene::model::init::init_model;
 use surgscene::model::extractor::Precision;
 use surgscene::model::kernels::amx::{self, bf16_to_f32, f32_to_bf16};
-use surgscene::model::kernels::{conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+use surgscene::model::kernels::{conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
 
 const TOL: f32 = 1e-4;
 
@@ -413,6 +413,48 @@ fn smoothed_bf16_unit_equals_conv_then_depthwise() {
     let dw = DepthwiseWeights::from_kernel(&rand(&[32, 1, 3, 3]), &rand(&[32])).unwrap();
     let bad = PaddedNhwc::zeros(1, 7, 8, 32, 1);
     let e = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &x, Epilogue { residual: Some(&bad), relu: false }, 1, Bf16Outputs::Both).err().expect("a residual mismatch").to_string();
+    assert!(e.contains("residual"), "{e}");
+}
+
+/// The ImageNet stem in bf16 with its max-pool in row bands (`conv_pooled`) against the two
+/// passes it replaces (the bf16 conv's f32 map, then `max_pool_3x3_s2[_and_round]`): the same
+/// values, bit for bit. Shapes: several strips and bands per image (100×640: four strips of
+/// bands of 2 pool rows at 64 channels), odd sizes (the pool's last row and column read the bottom and right
+/// border), a batch of three, a stride-1 conv (the flat segment plan).
+#[test]
+fn pooled_bf16_stem_equals_conv_then_max_pool() {
+    if !amx_or_refusal() {
+        return;
+    }
+    let cases = [
+        Case { batch: 1, cin: 3, cout: 64, h: 100, w: 640, k: 7, stride: 2, pad: 3 },
+        Case { batch: 3, cin: 3, cout: 16, h: 37, w: 29, k: 7, stride: 2, pad: 3 },
+        Case { batch: 2, cin: 3, cout: 32, h: 21, w: 34, k: 7, stride: 2, pad: 3 },
+        Case { batch: 1, cin: 16, cout: 32, h: 23, w: 19, k: 3, stride: 1, pad: 1 },
+    ];
+    for c in cases {
+        let name = format!("{c:?}");
+        let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), c.pad).unwrap();
+        let xb = Bf16Map::from_f32(&x);
+        let mut conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), Some(&rand(&[c.cout])), c.stride, c.pad).unwrap();
+        conv.enable_bf16().unwrap();
+        let ep = Epilogue { residual: None, relu: true };
+        let y = conv.forward_bf16(&xb, ep, 1).unwrap();
+        let (want, want16) = pool::max_pool_3x3_s2_and_round(&y, 1).unwrap();
+        for round in [true, false] {
+            let (got, got16) = conv_pooled::forward_bf16_pooled(&conv, &xb, ep, 1, round).unwrap();
+            assert!(got.data == want.data, "{name}: f32 map differs");
+            assert_eq!(got16.is_some(), round, "{name}");
+            if let Some(got16) = got16 {
+                assert!(got16.values() == want16.values(), "{name}: bf16 map differs");
+            }
+        }
+    }
+    let x = Bf16Map::from_f32(&PaddedNhwc::zeros(1, 8, 8, 16, 1));
+    let mut conv = ConvWeights::from_oihw(&rand(&[16, 16, 3, 3]), None, 1, 1).unwrap();
+    conv.enable_bf16().unwrap();
+    let res = PaddedNhwc::zeros(1, 8, 8, 16, 1);
+    let e = conv_pooled::forward_bf16_pooled(&conv, &x, Epilogue { residual: Some(&res), relu: true }, 1, true).err().expect("a residual").to_string();
     assert!(e.contains("residual"), "{e}");
 }
 

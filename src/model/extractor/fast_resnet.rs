@@ -7,7 +7,7 @@ use candle_core::{bail, Device, Result, Tensor};
 use super::cifar_resnet::{BasicBlock, CifarResNet18};
 use super::conv_bn::ConvBn;
 use super::imagenet_resnet::ImageNetResNet18;
-use crate::model::kernels::{conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+use crate::model::kernels::{conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
 
 /// Conv → [CBS depthwise] → + bias, with the epilogue after the last linear op.
 struct FastUnit {
@@ -227,6 +227,13 @@ impl FastResNet18 {
         let stem_ep = Epilogue { residual: None, relu: true };
         let mut h = match self.stem_kind {
             // The stem's own output feeds only the max-pool (f32).
+            // In bf16 the conv and the pool run together in row bands (the stem's 21 MB map at
+            // 640×512 stays in cache), with the same values (`conv_pooled`).
+            Stem::ImageNet if self.stem.cbs.is_none() && x.bf16.is_some() && self.stem.conv.has_bf16() => {
+                let xb = x.bf16.as_ref().expect("checked just above");
+                let (f32, bf16) = conv_pooled::forward_bf16_pooled(&self.stem.conv, xb, stem_ep, 1, first_wants.bf16)?;
+                Act { f32: Some(f32), bf16 }
+            }
             Stem::ImageNet => {
                 let y = self.stem.forward(&x, stem_ep, 1, output)?.into_f32()?;
                 if first_wants.bf16 {

@@ -1,14 +1,15 @@
 //! Inference-only CPU kernels for the extractor (issue #8): NHWC f32 convolution as GEMM with
 //! the bias (folded BN), residual add and ReLU fused per tile, the CBS depthwise kernel (fused
-//! with its bf16 conv in row bands, `conv_smoothed`), and
-//! the two poolings. Activations stay in one padded NHWC layout from the first conv to the
-//! last, so no stage copies or re-pads its input. Checked against candle's conv2d in
+//! with its bf16 conv in row bands, `conv_smoothed`), and the two poolings (the ImageNet stem's
+//! max-pool fused with its bf16 conv in row bands, `conv_pooled`). Activations stay in one
+//! padded NHWC layout from the first conv to the last, so no stage copies or re-pads its input. Checked against candle's conv2d in
 //! `tests/fast_kernels.rs`; training keeps the candle path (it needs autograd).
 
 pub mod amx;
 pub(crate) mod buffers;
 pub mod conv;
 pub mod conv_bf16;
+pub mod conv_pooled;
 pub mod conv_smoothed;
 pub mod depthwise;
 pub mod epilogue;

@@ -60,8 +60,9 @@ fn max_pool_maybe_rounded(x: &PaddedNhwc, out_pad: usize, round: bool) -> Result
 
 simd_fn! {
     /// One output row: per pixel, per run of up to 16 channels, the maximum of its 9 taps in
-    /// registers, written once.
-    fn max_row(dst: &mut [MaybeUninit<f32>], x: &[f32], src: [usize; 3], c: usize) {
+    /// registers, written once. `src`: where the three input rows start (at the padded column
+    /// left of the first pixel's window) in `x`.
+    pub(super) fn max_row(dst: &mut [MaybeUninit<f32>], x: &[f32], src: [usize; 3], c: usize) {
         for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
             for c0 in (0..c).step_by(16) {
                 let n = (c - c0).min(16);

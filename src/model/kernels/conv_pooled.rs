@@ -1,0 +1,133 @@
+//! The ImageNet stem in bf16 — 7×7/2 conv + bias + ReLU → 3×3/2 max-pool — in row bands, so
+//! the stem's f32 map never leaves the cache.
+//!
+//! Why: done as two passes, the stem writes its whole f32 map (at 640×512 paper widths 320 ×
+//! 256 × 64 values, 21 MB) and the max-pool reads it back, for a map nothing else reads. Here
+//! each task takes a strip of one image's pool rows and walks it in bands: the conv computes the
+//! band's stem rows into a small scratch (in L2), the pool turns every two of them into an
+//! output row at once, and the band's last stem row rolls over to the next band (pool row `y`
+//! reads padded stem rows `2y ..= 2y + 2`). Only a strip's first band recomputes a stem row its
+//! neighbouring strip also computes.
+//!
+//! Every value is computed as the two passes compute it (the same tiles per pixel, the same
+//! maxima, the same rounding), so the answers are bit-identical (`tests/fast_kernels.rs`).
+
+use candle_core::Result;
+use rayon::prelude::*;
+
+use std::mem::MaybeUninit;
+
+use super::conv::{ConvWeights, SendPtr};
+use super::conv_bf16::{round_to_bf16_into, Bf16Map, SegmentPlan};
+use super::epilogue::Epilogue;
+use super::nhwc::PaddedNhwc;
+use super::pool::max_row;
+
+/// Scratch per task: the band's stem rows, kept well inside a core's 2 MB L2 beside the input
+/// rows and weights the conv streams.
+const SCRATCH_BYTES: usize = 640 << 10;
+/// Strips have at least this many pool rows (each strip recomputes one stem row).
+const MIN_STRIP_ROWS: usize = 8;
+
+/// `max_pool_3x3_s2(conv(x) with ep)` from `xb` (the input rounded to bf16), with the pool's
+/// output rounded to bf16 as well when `round`: the same values as `conv.forward_bf16_to`
+/// (f32 output, border 1) followed by `pool::max_pool_3x3_s2[_and_round]`. `ep` must not add a
+/// residual (the stem has none).
+pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_pad: usize, round: bool) -> Result<(PaddedNhwc, Option<Bf16Map>)> {
+    if ep.residual.is_some() {
+        candle_core::bail!("pooled conv: the stem takes no residual");
+    }
+    let tiles = conv.bf16_tiles()?;
+    let (batch, h, w, c, pad) = xb.geometry();
+    // The stem's map as the two-pass path lays it out (border 1, which the pool reads as its
+    // zero padding: post-ReLU values are ≥ 0). Its segments' output offsets are in that layout;
+    // the scratch holds a window of its rows.
+    let (oh, ow) = conv.check_output(batch, h, w, c, pad, ep, 1)?;
+    let cout = conv.cout;
+    let plan = SegmentPlan::new(conv, xb, (oh, ow, 1));
+    let (ohp1, owp1) = (oh + 2, ow + 2);
+    let row_len = owp1 * cout;
+    let (ph, pw) = ((oh - 1) / 2 + 1, (ow - 1) / 2 + 1);
+    // A segment covers at most 16 flat positions, so one chosen for a row range writes at most
+    // 15 pixels either side of it: `margin` rows of slack above and below the window.
+    let margin = 15usize.div_ceil(owp1);
+    let band = ((SCRATCH_BYTES / (row_len * 4)).saturating_sub(1 + 2 * margin) / 2).clamp(1, ph);
+    let scratch_rows = 2 * band + 1 + 2 * margin;
+
+    let mut out = PaddedNhwc::unfilled(batch, ph, pw, cout, out_pad);
+    let mut out16 = round.then(|| Bf16Map::unfilled(batch, ph, pw, cout, out_pad));
+    let dst = SendPtr(out.ptr());
+    let dst16 = out16.as_mut().map(|u| SendPtr(u.ptr()));
+    let (php, pwp) = (ph + 2 * out_pad, pw + 2 * out_pad);
+
+    let threads = rayon::current_num_threads().max(1);
+    let strips = (4 * threads).div_ceil(batch).min(ph.div_ceil(MIN_STRIP_ROWS)).max(1);
+    let per_strip = ph.div_ceil(strips);
+    let tasks: Vec<(usize, usize, usize)> = (0..batch).flat_map(|b| (0..ph).step_by(per_strip).map(move |s0| (b, s0, (s0 + per_strip).min(ph)))).collect();
+    tasks.into_par_iter().for_each(|(b, s0, s1)| {
+        let mut scratch = vec![0f32; scratch_rows * row_len];
+        let image = b * ohp1 * row_len;
+        let mut y0 = s0;
+        while y0 < s1 {
+            let y1 = (y0 + band).min(s1);
+            // The window: padded stem rows 2·y0 ..= 2·y1 (image rows 2·y0 − 1 ..= 2·y1 − 1), at
+            // scratch rows margin .. margin + 2·(y1 − y0) + 1. Row 2·y0 rolled over from the band
+            // before, except in a strip's first band.
+            let top = (2 * y0) as isize - margin as isize;
+            let first = if y0 == s0 { (2 * y0).saturating_sub(1) } else { 2 * y0 };
+            let last = (2 * y1).min(oh);
+            if first < last {
+                // Flat offsets (in the stem's map) of the first and one past the last interior
+                // pixel of image rows first .. last.
+                let start = image + ((first + 1) * owp1 + 1) * cout;
+                let end = image + (last * owp1 + 1 + ow) * cout;
+                let span = plan.rows * cout;
+                let lo = plan.segments.partition_point(|s| s.o + span <= start);
+                let hi = plan.segments.partition_point(|s| s.o < end);
+                let base = image as isize + top * row_len as isize;
+                debug_assert!(
+                    plan.segments[lo..hi].iter().all(|s| s.o as isize >= base && (s.o + span) as isize <= base + scratch.len() as isize),
+                    "a chosen segment writes outside the scratch"
+                );
+                let window = SendPtr(scratch.as_mut_ptr().wrapping_offset(-base));
+                // SAFETY: `tiles` came from `enable_bf16` (AMX checked); the chosen segments
+                // write within `margin` rows of rows first .. last, all inside the scratch
+                // (`margin`), which is this task's alone.
+                unsafe { conv.run_segments(tiles, xb, ep, plan.rows, &plan.segments[lo..hi], Some(window), None) };
+            }
+            // The pool reads the border as zero padding: the side columns and the rows above
+            // and below the image.
+            for (i, row) in scratch.chunks_exact_mut(row_len).enumerate().skip(margin).take(2 * (y1 - y0) + 1) {
+                let padded = 2 * y0 + i - margin;
+                if padded == 0 || padded == ohp1 - 1 {
+                    row.fill(0.0);
+                } else {
+                    row[..cout].fill(0.0);
+                    row[row_len - cout..].fill(0.0);
+                }
+            }
+            for y in y0..y1 {
+                let src = [0, 1, 2].map(|dy| (margin + 2 * (y - y0) + dy) * row_len);
+                let o = ((b * php + y + out_pad) * pwp + out_pad) * cout;
+                // SAFETY: output row (b, y) is this task's alone (strips do not overlap) and its
+                // interior lies inside both maps (same layout); `max_row` writes all of it.
+                unsafe {
+                    let row = std::slice::from_raw_parts_mut(dst.at(o).cast::<MaybeUninit<f32>>(), pw * cout);
+                    max_row(row, &scratch, src, cout);
+                    if let Some(d16) = dst16 {
+                        let row16 = std::slice::from_raw_parts_mut(d16.at(o).cast::<MaybeUninit<u16>>(), pw * cout);
+                        round_to_bf16_into(row16, std::slice::from_raw_parts(dst.at(o), pw * cout));
+                    }
+                }
+            }
+            // Roll the window's last row (padded 2·y1) to the top for the next band.
+            let from = (margin + 2 * (y1 - y0)) * row_len;
+            scratch.copy_within(from..from + row_len, margin * row_len);
+            y0 = y1;
+        }
+    });
+    // SAFETY: every output row of every image was written above (the strips cover 0..ph).
+    let out = unsafe { PaddedNhwc::assume_filled(out, batch, ph, pw, cout, out_pad) };
+    let out16 = out16.map(|u| unsafe { Bf16Map::assume_filled(u, batch, ph, pw, cout, out_pad) });
+    Ok((out, out16))
+}
