@@ -2,8 +2,9 @@
 //! the bias (folded BN), residual add and ReLU fused per tile, the CBS depthwise kernel (fused
 //! with its bf16 conv in row bands, `conv_smoothed`), and the two poolings (the ImageNet stem's
 //! max-pool fused with its bf16 conv in row bands, `conv_pooled`). Activations stay in one
-//! padded NHWC layout from the first conv to the last, so no stage copies or re-pads its input. Checked against candle's conv2d in
-//! `tests/fast_kernels.rs`; training keeps the candle path (it needs autograd).
+//! padded NHWC layout from the first conv to the last, so no stage copies or re-pads its input.
+//! Checked against candle's conv2d in `tests/fast_kernels.rs`; training keeps the candle path
+//! (it needs autograd).
 
 pub mod amx;
 pub(crate) mod buffers;
