@@ -2,6 +2,8 @@
 //! beams propose only token 0 with their score unchanged, top-k over the flattened
 //! (beam × vocabulary) candidates with ties broken by the lower flat index, no length penalty.
 //! All beams of all samples are decoded together, one token per step, with cached keys/values.
+//! Once every beam has finished, the remaining steps skip the decoder (its output would not be
+//! read): the same answer as running it to the last step, for less.
 
 use std::cmp::Ordering;
 
