@@ -361,6 +361,16 @@ fn bf16_conv_equals_f32_conv_of_rounded_operands() {
     check_conv_cases(&cases, round_bf16, 1e-5, true);
 }
 
+/// A random input for case `c` (zero border `input_pad`), rounded to bf16, and a random conv
+/// (with a bias if `bias`) ready for bf16.
+fn bf16_input_and_conv(c: &Case, input_pad: usize, bias: bool) -> (Bf16Map, ConvWeights) {
+    let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), input_pad).unwrap();
+    let bias = bias.then(|| rand(&[c.cout]));
+    let mut conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), bias.as_ref(), c.stride, c.pad).unwrap();
+    conv.enable_bf16().unwrap();
+    (Bf16Map::from_f32(&x), conv)
+}
+
 /// The paper crop variant's bf16 unit in row bands (`conv_smoothed`) against the two passes it
 /// replaces (the bf16 conv's f32 map, then the depthwise): the same values, bit for bit, in
 /// every map asked for. Shapes: several strips and bands per image (200 wide: bands of 8 rows),
@@ -379,10 +389,7 @@ fn smoothed_bf16_unit_equals_conv_then_depthwise() {
     ];
     for c in cases {
         let name = format!("{c:?}");
-        let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), 1).unwrap();
-        let xb = Bf16Map::from_f32(&x);
-        let mut conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), None, c.stride, c.pad).unwrap();
-        conv.enable_bf16().unwrap();
+        let (xb, conv) = bf16_input_and_conv(&c, 1, false);
         let dw = DepthwiseWeights::from_kernel(&rand(&[c.cout, 1, 3, 3]), &rand(&[c.cout])).unwrap();
         let (oh, ow) = conv.out_size(c.h, c.w).unwrap();
         let res = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cout, oh, ow]), 1).unwrap();
@@ -434,10 +441,7 @@ fn pooled_bf16_stem_equals_conv_then_max_pool() {
     ];
     for c in cases {
         let name = format!("{c:?}");
-        let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), c.pad).unwrap();
-        let xb = Bf16Map::from_f32(&x);
-        let mut conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), Some(&rand(&[c.cout])), c.stride, c.pad).unwrap();
-        conv.enable_bf16().unwrap();
+        let (xb, conv) = bf16_input_and_conv(&c, c.pad, true);
         let ep = Epilogue { residual: None, relu: true };
         let y = conv.forward_bf16(&xb, ep, 1).unwrap();
         let (want, want16) = pool::max_pool_3x3_s2_and_round(&y, 1).unwrap();

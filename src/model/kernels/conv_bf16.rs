@@ -311,6 +311,52 @@ impl ConvWeights {
         });
     }
 
+    /// Output rows `rows` of image `b` of the border-1 output map `plan` was made for (`(oh, ow)`
+    /// interior pixels), through the plan's segments that cover them, into `scratch`: a window
+    /// of that map's padded rows from padded row `top` on (it may start above the image: the
+    /// banded passes keep slack rows, since a segment may write up to 15 pixels either side of
+    /// the rows it was chosen for). Panics if a chosen segment would write outside the window.
+    ///
+    /// # Safety
+    /// `tiles` are this conv's (`bf16_tiles`), and `plan` was made for this conv and `xb`.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn run_rows_into(
+        &self,
+        tiles: &Bf16Tiles,
+        xb: &Bf16Map,
+        ep: Epilogue,
+        plan: &SegmentPlan,
+        b: usize,
+        rows: std::ops::Range<usize>,
+        (oh, ow): (usize, usize),
+        top: isize,
+        scratch: &mut [f32],
+    ) {
+        if rows.is_empty() {
+            return;
+        }
+        let cout = self.cout;
+        let (owp1, row_len) = (ow + 2, (ow + 2) * cout);
+        let image = b * (oh + 2) * row_len;
+        // Flat offsets of the first and one past the last interior pixel of those rows.
+        let start = image + ((rows.start + 1) * owp1 + 1) * cout;
+        let end = image + (rows.end * owp1 + 1 + ow) * cout;
+        let span = plan.rows * cout;
+        let segs = &plan.segments[plan.segments.partition_point(|s| s.o + span <= start)..plan.segments.partition_point(|s| s.o < end)];
+        let base = image as isize + top * row_len as isize;
+        // Segments are in output order, so the first and the last bound all of them.
+        if let (Some(f), Some(l)) = (segs.first(), segs.last()) {
+            assert!(
+                f.o as isize >= base && (l.o + span) as isize <= base + scratch.len() as isize,
+                "bf16 conv: rows {rows:?} need more of the map than the scratch window holds"
+            );
+        }
+        let window = SendPtr(scratch.as_mut_ptr().wrapping_offset(-base));
+        // SAFETY: the caller's conditions, and every chosen segment writes inside `scratch`
+        // (asserted), which this call holds exclusively.
+        unsafe { self.run_segments(tiles, xb, ep, plan.rows, segs, Some(window), None) };
+    }
+
     /// The bf16 weight tiles, or an error naming what is missing.
     pub(super) fn bf16_tiles(&self) -> Result<&Bf16Tiles> {
         self.bf16.as_ref().ok_or_else(|| candle_core::Error::Msg("bf16 convolution: call enable_bf16 first".into()))
@@ -457,6 +503,33 @@ fn prefetch_read(p: *const u8) {
 fn prefetch_write(p: *const u8) {
     // SAFETY: as `prefetch_read`.
     unsafe { std::arch::asm!("prefetchw [{}]", in(reg) p, options(nostack, readonly, preserves_flags)) };
+}
+
+/// In a window of a border-1 map's padded rows (`scratch`, padded row `top` at scratch row
+/// `margin`), zero what the next pass reads as padding in the `count` rows from `top`: the side
+/// columns (the flat plan writes junk there) and whole rows above or below the image
+/// (`(oh, ow)` interior pixels of `cout` channels).
+pub(super) fn zero_window_padding(scratch: &mut [f32], (oh, ow, cout): (usize, usize, usize), margin: usize, top: usize, count: usize) {
+    let row_len = (ow + 2) * cout;
+    for (i, row) in scratch.chunks_exact_mut(row_len).skip(margin).take(count).enumerate() {
+        let padded = top + i;
+        if padded == 0 || padded == oh + 1 {
+            row.fill(0.0);
+        } else {
+            row[..cout].fill(0.0);
+            row[row_len - cout..].fill(0.0);
+        }
+    }
+}
+
+/// The tasks of a banded pass over `rows` output rows of each of `batch` images: `(image, first
+/// row, end row)` strips of at least `min_rows` rows, about four per thread in all, so both
+/// threads stay busy while each strip's first band is the only one that recomputes a row.
+pub(super) fn strip_tasks(batch: usize, rows: usize, min_rows: usize) -> Vec<(usize, usize, usize)> {
+    let threads = rayon::current_num_threads().max(1);
+    let strips = (4 * threads).div_ceil(batch).min(rows.div_ceil(min_rows)).max(1);
+    let per_strip = rows.div_ceil(strips);
+    (0..batch).flat_map(|b| (0..rows).step_by(per_strip).map(move |s0| (b, s0, (s0 + per_strip).min(rows)))).collect()
 }
 
 /// A run of `SegmentPlan::rows` output pixels computed as one A tile: where its A rows start

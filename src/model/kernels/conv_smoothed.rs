@@ -17,7 +17,7 @@ use candle_core::{bail, Result};
 use rayon::prelude::*;
 
 use super::conv::{ConvWeights, SendPtr};
-use super::conv_bf16::{Bf16Map, Bf16Outputs, SegmentPlan};
+use super::conv_bf16::{strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs, SegmentPlan};
 use super::depthwise::DepthwiseWeights;
 use super::epilogue::Epilogue;
 use super::nhwc::PaddedNhwc;
@@ -47,7 +47,7 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
     // The conv's (unsmoothed) map as the two-pass path lays it out: border 1. Its segments'
     // output offsets are in that layout; the scratch holds a window of its rows.
     let plan = SegmentPlan::new(conv, xb, (oh, ow, 1));
-    let (ohp1, owp1) = (oh + 2, ow + 2);
+    let owp1 = ow + 2;
     let row_len = owp1 * cout;
     // A segment covers at most 16 flat positions, so one chosen for a row range writes at
     // most 15 pixels either side of it: `margin` rows of slack above and below the window.
@@ -61,13 +61,8 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
     let dst16 = out16.as_mut().map(|u| SendPtr(u.ptr()));
     let (ohp, owp) = (oh + 2 * out_pad, ow + 2 * out_pad);
 
-    let threads = rayon::current_num_threads().max(1);
-    let strips = (4 * threads).div_ceil(batch).min(oh.div_ceil(MIN_STRIP_ROWS)).max(1);
-    let per_strip = oh.div_ceil(strips);
-    let tasks: Vec<(usize, usize, usize)> = (0..batch).flat_map(|b| (0..oh).step_by(per_strip).map(move |s0| (b, s0, (s0 + per_strip).min(oh)))).collect();
-    tasks.into_par_iter().for_each(|(b, s0, s1)| {
+    strip_tasks(batch, oh, MIN_STRIP_ROWS).into_par_iter().for_each(|(b, s0, s1)| {
         let mut scratch = vec![0f32; scratch_rows * row_len];
-        let image = b * ohp1 * row_len;
         let mut y0 = s0;
         while y0 < s1 {
             let y1 = (y0 + band).min(s1);
@@ -77,36 +72,11 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
             let top = y0 as isize - margin as isize;
             let first = if y0 == s0 { y0.saturating_sub(1) } else { y0 + 1 };
             let last = (y1 + 1).min(oh);
-            if first < last {
-                // Flat offsets (in the conv's map) of the first and one past the last interior
-                // pixel of image rows first .. last.
-                let start = image + ((first + 1) * owp1 + 1) * cout;
-                let end = image + (last * owp1 + 1 + ow) * cout;
-                let span = plan.rows * cout;
-                let lo = plan.segments.partition_point(|s| s.o + span <= start);
-                let hi = plan.segments.partition_point(|s| s.o < end);
-                let base = image as isize + top * row_len as isize;
-                debug_assert!(
-                    plan.segments[lo..hi].iter().all(|s| s.o as isize >= base && (s.o + span) as isize <= base + scratch.len() as isize),
-                    "a chosen segment writes outside the scratch"
-                );
-                let window = SendPtr(scratch.as_mut_ptr().wrapping_offset(-base));
-                // SAFETY: `tiles` came from `enable_bf16` (AMX checked); the chosen segments
-                // write within `margin` rows of rows first .. last, all inside the scratch
-                // (`margin`), which is this task's alone.
-                unsafe { conv.run_segments(tiles, xb, Epilogue::default(), plan.rows, &plan.segments[lo..hi], Some(window), None) };
-            }
+            // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
+            unsafe { conv.run_rows_into(tiles, xb, Epilogue::default(), &plan, b, first..last, (oh, ow), top, &mut scratch) };
             // The depthwise reads the border as zero padding: the side columns (the flat plan
             // writes junk there) and the rows above and below the image.
-            for (i, row) in scratch.chunks_exact_mut(row_len).enumerate().skip(margin).take(y1 - y0 + 2) {
-                let padded = y0 + i - margin;
-                if padded == 0 || padded == ohp1 - 1 {
-                    row.fill(0.0);
-                } else {
-                    row[..cout].fill(0.0);
-                    row[row_len - cout..].fill(0.0);
-                }
-            }
+            zero_window_padding(&mut scratch, (oh, ow, cout), margin, y0, y1 - y0 + 2);
             for y in y0..y1 {
                 let src = [0, 1, 2].map(|dy| (margin + y - y0 + dy) * row_len);
                 let o = ((b * ohp + y + out_pad) * owp + out_pad) * cout;
