@@ -280,6 +280,9 @@ def main():
 
         samples = {e: [] for e in engines}
         samples.update({"surgscene-heads": [], "surgscene-whole": [], "torch-heads": [], "torch-whole": []})
+        # Each round's samples too: engines run back to back within a round, so a ratio of two
+        # engines' medians in the same round cancels the host's slower drifts (render_md).
+        by_round = {k: [[] for _ in range(args.rounds)] for k in samples}
         for name, fn in runners.items():  # warm-up once, outside the timing
             fn()
         for r in range(args.rounds):
@@ -301,11 +304,16 @@ def main():
                     if e == "torch" and torch_heads is not None:
                         samples["torch-heads"] += timed(torch_heads, args.iters)
                         samples["torch-whole"] += timed(torch_whole, args.iters)
+            for k, v in samples.items():
+                by_round[k][r] = v[sum(len(x) for x in by_round[k][:r]):]
             log(f"  round {r + 1}/{args.rounds}: " + ", ".join(
                 f"{k} {statistics.median(v):.1f}" for k, v in samples.items() if v))
         med = {k: statistics.median(v) for k, v in samples.items() if v}
         results[wl] = {"title": title, "gflop": first["extractor"]["gflop"], "boxes": nbox, "input": first["model"]["input"],
                        "medians_ms": med, "n": {k: len(v) for k, v in samples.items() if v}, "checks": checks,
+                       "mins_ms": {k: min(v) for k, v in samples.items() if v},
+                       "round_medians_ms": {k: [statistics.median(x) if x else None for x in rs]
+                                            for k, rs in by_round.items() if samples[k]},
                        "surgscene_command": cmd}
         write(args, T, peak_json, versions, peaks, load_before, results)  # after each workload: partial runs survive
     print(write(args, T, peak_json, versions, peaks, load_before, results))
@@ -361,6 +369,26 @@ def render_md(o):
         pctb = f" ({100 * gfb / p['amx_bf16']:.0f}%)" if gfb and p.get("amx_bf16") else ""
         lines.append(f"| {r['title']} | {r['gflop']:.1f} | {fmt(s)} | {fmt(sb)} | {fmt(m.get('torch'))} | {fmt(m.get('ort'))} | "
                      f"{fmt(m.get('ov-f32'))} | {fmt(m.get('ov-bf16'))} | {ratio} | {rbf} | {fmt(gf)}{pct} | {fmt(gfb)}{pctb} |")
+    lines += ["", "### The same run read three ways", "",
+              "On a shared host one engine's median can move by half between runs. Besides the ratio of medians "
+              "above: the ratio of each engine's fastest iteration (best of), and the median over rounds of the "
+              "ratio within each round (paired: the engines ran back to back, so drifts of the host's speed "
+              "cancel). The f32 peer is the one with the lowest median.", "",
+              "| workload | f32 / best f32 peer: medians | best of | paired | bf16 / OV bf16: medians | best of | paired |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    for wl, r in o["workloads"].items():
+        m, lo, rm = r["medians_ms"], r.get("mins_ms", {}), r.get("round_medians_ms", {})
+        peers = [k for k in ("torch", "ort", "ov-f32") if k in m]
+        best = min(peers, key=lambda k: m[k]) if peers else None
+
+        def ratios(a, b):
+            if a not in m or b is None or b not in m:
+                return ["—"] * 3
+            pairs = [x / y for x, y in zip(rm.get(a, []), rm.get(b, [])) if x and y]
+            return [f"{m[a] / m[b]:.2f}×",
+                    f"{lo[a] / lo[b]:.2f}×" if a in lo and b in lo else "—",
+                    f"{statistics.median(pairs):.2f}×" if pairs else "—"]
+        lines.append(f"| {r['title']} | " + " | ".join(ratios("surgscene", best) + ratios("surgscene-bf16", "ov-bf16")) + " |")
     lines += ["", "## Heads (caption encoder + beam search + graph) and the whole frame (crop/resize + extractor + heads), vs PyTorch eager", "",
               "The PyTorch side is the reference implementation of tests/reference/ (written for exactness: a "
               "Python loop per beam step and per graph node), so these ratios compare against an unoptimised "

@@ -101,7 +101,8 @@ impl DepthwiseWeights {
 
 simd_fn! {
     /// One output row: `src[dy]` is where input row `oy + dy - 1`, column -1 starts. Pixels
-    /// outer, runs of 16 channels (then 8, then 1) inner, so the residual, the input rows and
+    /// outer (four at a time where the channels are a multiple of 16), runs of 16 channels
+    /// (then 8, then 1) inner, so the residual, the input rows and
     /// the outputs are walked in address order (channel runs outer strided them by the pixel
     /// and stalled on the residual, `perf`, log entry 28). Per value `bias (+ residual)`, then
     /// the nine taps fused multiply-added row by row, then ReLU: the order of the f32 reference.
@@ -123,7 +124,19 @@ simd_fn! {
             relu,
             c,
         };
-        for ox in 0..w {
+        // Four pixels at a time where the channels come in runs of 16: see `Kernel::run4`.
+        let mut ox = 0;
+        if c % 16 == 0 {
+            while ox + 4 <= w {
+                for c0 in (0..c).step_by(16) {
+                    // SAFETY: pixels ox..ox + 4 ≤ w and channels c0 + 16 ≤ c: inside the
+                    // bounds asserted above.
+                    unsafe { k.run4::<16>(ox, c0) };
+                }
+                ox += 4;
+            }
+        }
+        for ox in ox..w {
             let mut c0 = 0;
             // SAFETY: pixel ox < w and channels c0 + N ≤ c: inside the bounds asserted above.
             unsafe {
@@ -168,6 +181,58 @@ unsafe fn lane<const N: usize>(p: *const f32, o: usize) -> [f32; N] {
 }
 
 impl Kernel {
+    /// Channels `c0..c0 + N` of pixels `ox..ox + 4`. One pixel at a time (`run`) waits on its
+    /// nine dependent multiply-adds and loads every input vector three times, once for each
+    /// window that shares it; here the four pixels' chains run side by side, each of the six
+    /// input columns of a row is loaded once, and each tap once for the four pixels. The pass
+    /// alone on a one-crop 224² × 64 map: −30 % (log entry 39); where it waits on memory (six
+    /// crops, or inside the bf16 unit, `conv_smoothed`) it gains nothing. Every value's
+    /// arithmetic and its order are `run`'s, so the results are the same bits (tested).
+    ///
+    /// # Safety
+    /// `ox + 4 ≤` the row's pixels and `c0 + N ≤ c`.
+    #[inline(always)]
+    unsafe fn run4<const N: usize>(&self, ox: usize, c0: usize) {
+        let c = self.c;
+        // SAFETY: within the bounds `depthwise_row` asserted (this function's contract).
+        unsafe {
+            let mut v = [lane::<N>(self.bias, c0); 4];
+            if let Some(r) = self.res {
+                for (p, vp) in v.iter_mut().enumerate() {
+                    let r = lane::<N>(r, (ox + p) * c + c0);
+                    for i in 0..N {
+                        vp[i] += r[i];
+                    }
+                }
+            }
+            for (dy, &row) in self.x.iter().enumerate() {
+                let cols: [[f32; N]; 6] = std::array::from_fn(|k| lane::<N>(row, (ox + k) * c + c0));
+                for dx in 0..3 {
+                    let tap = lane::<N>(self.taps, (dy * 3 + dx) * c + c0);
+                    for (p, vp) in v.iter_mut().enumerate() {
+                        for i in 0..N {
+                            vp[i] = cols[p + dx][i].mul_add(tap[i], vp[i]);
+                        }
+                    }
+                }
+            }
+            for (p, vp) in v.iter_mut().enumerate() {
+                if self.relu {
+                    for vi in vp.iter_mut() {
+                        *vi = vi.max(0.0);
+                    }
+                }
+                let o = (ox + p) * c + c0;
+                if let Some(d) = self.dst {
+                    d.add(o).cast::<[f32; N]>().write_unaligned(*vp);
+                }
+                if let Some(d) = self.dst16 {
+                    d.add(o).cast::<[u16; N]>().write_unaligned(vp.map(f32_to_bf16));
+                }
+            }
+        }
+    }
+
     /// Channels `c0..c0 + N` of pixel `ox` (inlined into `depthwise_row`'s instruction-set
     /// variants, where `[f32; N]` is one vector register for N = 16).
     ///
@@ -206,6 +271,66 @@ impl Kernel {
             if let Some(d) = self.dst16 {
                 d.add(o).cast::<[u16; N]>().write_unaligned(v.map(f32_to_bf16));
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic values in [-1, 1), some exactly zero (so ReLU and bf16 ties are exercised).
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                if s % 11 == 0 { 0.0 } else { (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0 }
+            })
+            .collect()
+    }
+
+    /// `run4` gives the same bits as four calls of `run` (the one-pixel path, which
+    /// `tests/fast_kernels.rs` checks against candle): with and without residual and ReLU, into
+    /// the f32 map, the bf16 map and both.
+    #[test]
+    fn four_pixels_at_once_give_the_one_pixel_bits() {
+        let (c, w) = (48, 9);
+        let x = values(3 * (w + 2) * c, 1);
+        let taps = values(9 * c, 2);
+        let bias = values(c, 3);
+        let res = values(w * c, 4);
+        for (with_res, relu) in [(false, false), (true, false), (false, true), (true, true)] {
+            let run = |four: bool| {
+                let (mut d32, mut d16) = (vec![f32::NAN; w * c], vec![0xffffu16; w * c]);
+                let k = Kernel {
+                    x: [0, 1, 2].map(|dy| x[dy * (w + 2) * c..].as_ptr()),
+                    taps: taps.as_ptr(),
+                    bias: bias.as_ptr(),
+                    res: with_res.then(|| res.as_ptr()),
+                    dst: Some(d32.as_mut_ptr()),
+                    dst16: Some(d16.as_mut_ptr()),
+                    relu,
+                    c,
+                };
+                for c0 in (0..c).step_by(16) {
+                    // SAFETY: pixels 1..5 and 16 channels from c0 lie inside every buffer above.
+                    unsafe {
+                        if four {
+                            k.run4::<16>(1, c0);
+                        } else {
+                            (1..5).for_each(|ox| k.run::<16>(ox, c0));
+                        }
+                    }
+                }
+                (d32.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), d16)
+            };
+            let (one, four) = (run(false), run(true));
+            assert!(one == four, "residual {with_res}, relu {relu}: four pixels at once differ from one at a time");
+            // Pixels 1..5 were written, the others not.
+            assert!(four.1[c..5 * c].iter().all(|&v| v != 0xffff) && four.1[5 * c..].iter().all(|&v| v == 0xffff));
         }
     }
 }
