@@ -153,7 +153,12 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--iters", type=int, default=3)
-    ap.add_argument("--surgscene-warmup", type=int, default=1,
+    # Each surgscene run is a fresh process, each peer one process warmed up once and timed over
+    # every round. A fresh surgscene process still fills its buffer pools and faults in its
+    # maps over its first iterations: after one warm-up, the next two ran 10-20 % slower than
+    # the steady state (640x512 bf16: 40.3, 36.7, then 31.5-33.6 ms; log entry 44). Three
+    # warm-ups put both sides in the steady state a server runs in.
+    ap.add_argument("--surgscene-warmup", type=int, default=3,
                     help="untimed iterations inside each surgscene run (0 counts its first, cold iteration)")
     ap.add_argument("--workloads", default="crop1,crop6,frame640,frame1280")
     ap.add_argument("--engines", default=",".join(ENGINES))

@@ -27,6 +27,11 @@ pub struct Args {
     /// `f32`: the reference arithmetic. `GET /v1/model` says which one runs.
     #[arg(long, env = "SURGSCENE_PRECISION", value_enum, default_value = "auto")]
     pub precision: PrecisionArg,
+    /// Synthetic 1280×1024 frames run through the model before the server listens, so the
+    /// first camera frames are not its slowest (a fresh process fills its buffers over its first
+    /// frames). 0: listen at once.
+    #[arg(long, env = "SURGSCENE_WARMUP_FRAMES", default_value_t = 3)]
+    pub warmup_frames: usize,
     /// Address to listen on (default 127.0.0.1:8080).
     #[arg(long, env = "SURGSCENE_ADDR")]
     pub addr: Option<SocketAddr>,
@@ -153,6 +158,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let weights = cfg.weights.clone().unwrap_or_else(default_weights_dir);
     let model = load_model(&weights, args.precision).with_context(|| format!("loading the model from {}", weights.display()))?;
     let precision = model.info().precision;
+    warm_up(&*model, args.warmup_frames);
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async move {
         let demo_token = if args.demo { first_api_key(&cfg)? } else { None };
@@ -181,6 +187,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         result
     })
+}
+
+/// `frames` warm-up frames (`engine::warmup`), logged; a frame the model refuses is a warning,
+/// not a reason to stop (real frames may still be served).
+pub fn warm_up(model: &dyn FrameModel, frames: usize) {
+    if frames == 0 {
+        return;
+    }
+    match crate::engine::warmup::warm_up(model, frames, crate::engine::warmup::WARMUP_FRAME) {
+        Ok(w) => tracing::info!(frames, first_ms = %format!("{:.1}", w.frames_ms[0]), last_ms = %format!("{:.1}", w.frames_ms[frames - 1]), "warmed up"),
+        Err(e) => eprintln!("warning: {e:#}"),
+    }
 }
 
 /// Where a local client reaches a server bound to `addr` (a wildcard bind means loopback).

@@ -8,6 +8,7 @@ pub mod batcher;
 pub mod model;
 mod preparer;
 pub mod stats;
+pub mod warmup;
 mod worker;
 
 use std::sync::{Arc, Mutex};

@@ -1,0 +1,117 @@
+//! A few synthetic frames through the model before the server listens.
+//!
+//! Why: a fresh process fills its activation-buffer pools, faults in its maps and packs what it
+//! packs lazily over its first frames, which then run slower than every later one (the default
+//! model in bf16: 24 ms for the first frame, 12–19 ms from the third on; docs/PERFORMANCE.md log
+//! entry 44). Served cold, those are the first frames of the first stream, and over a session
+//! they sit among its slowest — its p99. Warmed, the first camera frame runs as fast as the
+//! hundredth.
+
+use std::time::Instant;
+
+use super::model::{FrameInput, FrameModel};
+use crate::bench::input::{synthetic_frame, Encoding};
+
+/// Camera frame size of the warm-up frames: EndoVis18's.
+pub const WARMUP_FRAME: (u32, u32) = (1280, 1024);
+/// Boxes per warm-up frame: tissue and two instruments.
+const WARMUP_BOXES: usize = 3;
+
+/// How long each warm-up frame took (preprocessing and model), in order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WarmUp {
+    pub frames_ms: Vec<f64>,
+}
+
+/// Run `frames` synthetic frames of `size` through `model` (`prepare`, then `infer_batch`), one
+/// at a time as a lone stream's frames run. Fails on the first frame the model refuses, naming
+/// it; the caller decides whether that stops the server.
+pub fn warm_up(model: &dyn FrameModel, frames: usize, size: (u32, u32)) -> anyhow::Result<WarmUp> {
+    if frames == 0 {
+        return Ok(WarmUp { frames_ms: vec![] });
+    }
+    // One scene, rendered once (the same frame each time warms the same buffers).
+    let synthetic = synthetic_frame(size.0, size.1, WARMUP_BOXES, Encoding::Ppm, 0, 0, &model.info().node_classes)?;
+    let image = image::load_from_memory(&synthetic.encoded)?.into_rgb8();
+    let mut frames_ms = Vec::with_capacity(frames);
+    for i in 0..frames {
+        let mut frame = FrameInput::new(image.clone(), synthetic.boxes.clone());
+        let start = Instant::now();
+        let answer = model.prepare(&mut frame).and_then(|()| model.infer_batch(std::slice::from_ref(&frame)).remove(0));
+        answer.map_err(|e| anyhow::anyhow!("warm-up frame {} of {frames}: the model refused it: {e}", i + 1))?;
+        frames_ms.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(WarmUp { frames_ms })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::error::ModelError;
+    use crate::protocol::{ModelInfo, Report};
+    use std::sync::Mutex;
+
+    /// Records what it is given; refuses the frame numbered `refuse` (0-based), if any.
+    struct Recorder {
+        seen: Mutex<Vec<(u32, u32, Vec<String>, bool)>>,
+        refuse: Option<usize>,
+    }
+
+    impl FrameModel for Recorder {
+        fn info(&self) -> ModelInfo {
+            ModelInfo {
+                name: "recorder".into(),
+                variant: "frame".into(),
+                node_classes: vec!["kidney".into(), "forceps".into(), "scissors".into()],
+                interactions: vec![],
+                vocab_size: 0,
+                weights_hash: String::new(),
+                caption_regions: 6,
+                precision: None,
+            }
+        }
+        fn prepare(&self, frame: &mut FrameInput) -> Result<(), ModelError> {
+            frame.prepared = Some(candle_core::Tensor::zeros(1, candle_core::DType::F32, &candle_core::Device::Cpu)?);
+            Ok(())
+        }
+        fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {
+            let mut seen = self.seen.lock().unwrap();
+            frames
+                .iter()
+                .map(|f| {
+                    seen.push((f.image.width(), f.image.height(), f.boxes.iter().map(|b| b.label.clone()).collect(), f.prepared.is_some()));
+                    if Some(seen.len() - 1) == self.refuse {
+                        return Err(ModelError::Other("no".into()));
+                    }
+                    Ok(Report { nodes: vec![], edges: vec![], caption: String::new(), timings_ms: Default::default(), notes: vec![], model: None, session: None, seq: None })
+                })
+                .collect()
+        }
+    }
+
+    #[test]
+    fn each_frame_is_prepared_then_run_alone_at_the_asked_size() {
+        let model = Recorder { seen: Mutex::new(vec![]), refuse: None };
+        let w = warm_up(&model, 3, (320, 256)).unwrap();
+        assert_eq!(w.frames_ms.len(), 3);
+        let seen = model.seen.lock().unwrap();
+        assert_eq!(seen.len(), 3);
+        for (width, height, labels, prepared) in seen.iter() {
+            assert_eq!((*width, *height), (320, 256));
+            assert!(*prepared, "infer_batch got a frame `prepare` had not seen");
+            assert_eq!(labels.len(), WARMUP_BOXES);
+            assert_eq!(labels[0], "kidney", "tissue box first");
+            assert!(labels[1..].iter().all(|l| l != "kidney"), "{labels:?}");
+        }
+        drop(seen);
+        assert!(warm_up(&model, 0, (320, 256)).unwrap().frames_ms.is_empty());
+    }
+
+    #[test]
+    fn a_refused_frame_is_an_error_naming_it() {
+        let model = Recorder { seen: Mutex::new(vec![]), refuse: Some(1) };
+        let e = warm_up(&model, 3, (64, 64)).unwrap_err().to_string();
+        assert!(e.contains("warm-up frame 2 of 3") && e.contains("no"), "{e}");
+        assert_eq!(model.seen.lock().unwrap().len(), 2, "stopped at the refused frame");
+    }
+}
