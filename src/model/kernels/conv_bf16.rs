@@ -16,10 +16,12 @@
 //! f32 accumulator tiles; A and B tiles are reloaded per K step (the 2×2 pattern whose rate
 //! `bench::peak` measures). Rows of the output are split across rayon tasks. Within a task the
 //! units run pixels outer when all the weight tiles fit in L2 (each input run is then read
-//! once, and a pixel's channels are written together), channels outer otherwise. The epilogue
-//! was memory-bound (a third of the conv time stalled on its residual loads and output
-//! stores): while one unit multiplies, the lines the next unit's epilogue touches are
-//! prefetched, a few per K step (docs/PERFORMANCE.md, log entry 26).
+//! once, and a pixel's channels are written together), channels outer otherwise. Each unit's
+//! epilogue (bias, residual, ReLU, the bf16 rounding) runs one unit late: after the next
+//! unit's K loop is issued, so the vector units work while the tile unit multiplies, instead
+//! of the tile unit idling through every epilogue (docs/PERFORMANCE.md, log entry 45; it
+//! replaces entry 26's prefetching of the next epilogue's lines, which cost more than it saved
+//! once the epilogue overlapped).
 
 use std::mem::MaybeUninit;
 
@@ -388,14 +390,32 @@ impl ConvWeights {
         cfg.set(4, m_rows, K_CHUNK * 2).set(5, m_rows, K_CHUNK * 2).set(6, K_CHUNK / 2, N_TILE * 4).set(7, K_CHUNK / 2, N_TILE * 4);
 
         let pixels_outer = n_tiles * k_tiles * B_TILE_LEN * 2 <= B_RESIDENT_BYTES;
-        let mut acc = AccTiles([0f32; 4 * M_TILE * N_TILE]);
         // This call's work units in order: (first of its two N tiles, its segment pair).
         let items: Vec<(usize, &[Segment])> = if pixels_outer {
             segs.chunks(2).flat_map(|p| (0..n_tiles).step_by(2).map(move |nt| (nt, p))).collect()
         } else {
             (0..n_tiles).step_by(2).flat_map(|nt| segs.chunks(2).map(move |p| (nt, p))).collect()
         };
-        let steps = k * chunks;
+        // Two sets of accumulators: one unit's, stored for its deferred epilogue, and the next's.
+        let mut acc = [AccTiles([0f32; 4 * M_TILE * N_TILE]), AccTiles([0f32; 4 * M_TILE * N_TILE])];
+        // The epilogue of one unit: its accumulators (in `acc`) + bias (+ residual), ReLU, into
+        // the maps.
+        let finish = |nt: usize, pair: &[Segment], acc: &AccTiles| {
+            let two_n = nt + 1 < n_tiles;
+            for (si, &Segment { o, .. }) in pair.iter().enumerate() {
+                for q in 0..if two_n { 2 } else { 1 } {
+                    let n0 = (nt + q) * N_TILE;
+                    let len = (m_rows - 1) * cout + N_TILE;
+                    // SAFETY: the pixels o.. of this segment are this call's alone and
+                    // inside the maps (this function's contract).
+                    let d = dst.map(|p| unsafe { std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len) });
+                    let d16 = dst16.map(|p| unsafe { std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len) });
+                    let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
+                    let t = si * 2 + q;
+                    store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
+                }
+            }
+        };
         // SAFETY: AMX is available (this function's contract). A reads stay inside `x.data`: a
         // run starts at a pixel of the map (an output pixel's window, or in the flat plan a
         // border pixel between two rows' windows) and reads at most `chunks·32 ≤ k·Cin + 31`
@@ -403,6 +423,7 @@ impl ConvWeights {
         // go to `acc`.
         unsafe {
             amx::load_config(&cfg);
+            let mut pending: Option<(usize, &[Segment], usize)> = None;
             for (w, &(nt, pair)) in items.iter().enumerate() {
                 let two_n = nt + 1 < n_tiles;
                 let b0 = tiles.tiles.as_ptr().add(nt * k_tiles * B_TILE_LEN);
@@ -410,99 +431,29 @@ impl ConvWeights {
                 let two_m = pair.len() == 2;
                 let a0 = xin.add(pair[0].a);
                 let a1 = xin.add(pair[pair.len() - 1].a);
-                // While this unit's tiles multiply, pull in the lines the next unit's
-                // epilogue reads (residual) and writes (outputs), a few per K step: its
-                // loads and stores then hit cache instead of stalling after the K loop.
-                let next = items.get(w + 1).map(|&(nnt, np)| TileLines::new(nnt, np, n_tiles, m_rows, cout));
-                let n_lines = next.as_ref().map_or(0, |l| l.rows());
                 amx::zero_accumulators();
-                let mut t = 0;
                 for dy in 0..k {
                     for j in 0..chunks {
                         let ka = dy * dy_step + j * K_CHUNK;
                         let kb = (dy * chunks + j) * B_TILE_LEN;
                         amx::step(a0.add(ka), a1.add(ka), a_stride, b0.add(kb), b1.add(kb), two_m, two_n);
-                        if let Some(l) = &next {
-                            for r in t * n_lines / steps..(t + 1) * n_lines / steps {
-                                l.prefetch(r, ep.residual.map(|rm| rm.data.as_ptr()), dst, dst16);
-                            }
-                        }
-                        t += 1;
                     }
                 }
-                amx::store_accumulators(acc.0.as_mut_ptr());
-                for (si, &Segment { o, .. }) in pair.iter().enumerate() {
-                    for q in 0..if two_n { 2 } else { 1 } {
-                        let n0 = (nt + q) * N_TILE;
-                        let len = (m_rows - 1) * cout + N_TILE;
-                        // SAFETY: the pixels o.. of this segment are this call's alone and
-                        // inside the maps (this function's contract).
-                        let d = dst.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len));
-                        let d16 = dst16.map(|p| std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len));
-                        let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
-                        let t = si * 2 + q;
-                        store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
-                    }
+                let buf = w % 2;
+                // While the tile unit works through this unit's products, the vector units run
+                // the previous unit's epilogue.
+                if let Some((pnt, ppair, pbuf)) = pending.take() {
+                    finish(pnt, ppair, &acc[pbuf]);
                 }
+                amx::store_accumulators(acc[buf].0.as_mut_ptr());
+                pending = Some((nt, pair, buf));
+            }
+            if let Some((pnt, ppair, pbuf)) = pending {
+                finish(pnt, ppair, &acc[pbuf]);
             }
             amx::release();
         }
     }
-}
-
-/// The cache lines one work unit's epilogue touches, row by row: per segment, per N tile, per
-/// pixel, its 16 values in the residual and in each output map (two lines for the f32 maps,
-/// which are not 64-byte aligned; one for the bf16 map).
-struct TileLines<'a> {
-    nt: usize,
-    pair: &'a [Segment],
-    qs: usize,
-    m_rows: usize,
-    cout: usize,
-}
-
-impl<'a> TileLines<'a> {
-    fn new(nt: usize, pair: &'a [Segment], n_tiles: usize, m_rows: usize, cout: usize) -> Self {
-        Self { nt, pair, qs: if nt + 1 < n_tiles { 2 } else { 1 }, m_rows, cout }
-    }
-
-    fn rows(&self) -> usize {
-        self.pair.len() * self.qs * self.m_rows
-    }
-
-    /// Prefetch row `r` (of `rows()`): the residual's lines for reading, the outputs' for
-    /// writing. Only hints: an address past a map is never dereferenced.
-    #[inline(always)]
-    fn prefetch(&self, r: usize, residual: Option<*const f32>, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
-        let (seg, rest) = (r / (self.qs * self.m_rows), r % (self.qs * self.m_rows));
-        let (q, i) = (rest / self.m_rows, rest % self.m_rows);
-        let at = self.pair[seg].o + (self.nt + q) * N_TILE + i * self.cout;
-        if let Some(p) = residual {
-            prefetch_read(p.wrapping_add(at).cast());
-            prefetch_read(p.wrapping_add(at + N_TILE - 1).cast());
-        }
-        if let Some(d) = dst {
-            prefetch_write(d.at(at).cast());
-            prefetch_write(d.at(at + N_TILE - 1).cast());
-        }
-        // A bf16 row (32 bytes, at a multiple of 16 values from a 64-byte-aligned start) lies
-        // in one line.
-        if let Some(d) = dst16 {
-            prefetch_write(d.at(at).cast());
-        }
-    }
-}
-
-#[inline(always)]
-fn prefetch_read(p: *const u8) {
-    // SAFETY: a prefetch never faults and changes no architectural state.
-    unsafe { std::arch::asm!("prefetcht0 [{}]", in(reg) p, options(nostack, readonly, preserves_flags)) };
-}
-
-#[inline(always)]
-fn prefetch_write(p: *const u8) {
-    // SAFETY: as `prefetch_read`.
-    unsafe { std::arch::asm!("prefetchw [{}]", in(reg) p, options(nostack, readonly, preserves_flags)) };
 }
 
 /// In a window of a border-1 map's padded rows (`scratch`, padded row `top` at scratch row
@@ -628,33 +579,39 @@ simd_fn! {
     /// the same place (each where given; the maps' interiors are not initialised before).
     #[allow(clippy::too_many_arguments)]
     fn store_tile(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, stride: usize, acc: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, relu: bool, rows: usize) {
+        // Rows as fixed-size arrays: each step below is one vector operation with the row in a
+        // register. Over slices of run-time length the bias went through a 4-wide loop and the
+        // row through the stack between steps (log entry 45).
         let (mut dst, mut dst16) = (dst, dst16);
+        let bias: Option<&[f32; N_TILE]> = bias.map(|b| b[..N_TILE].try_into().expect("16 biases"));
         for i in 0..rows {
-            let mut v = [0f32; N_TILE];
-            v.copy_from_slice(&acc[i * N_TILE..(i + 1) * N_TILE]);
+            let mut v: [f32; N_TILE] = acc[i * N_TILE..][..N_TILE].try_into().expect("16 accumulators");
             if let Some(b) = bias {
-                for (v, b) in v.iter_mut().zip(b) {
-                    *v += *b;
+                for k in 0..N_TILE {
+                    v[k] += b[k];
                 }
             }
             if let Some(r) = res {
-                for (v, r) in v.iter_mut().zip(&r[i * stride..i * stride + N_TILE]) {
-                    *v += *r;
+                let r: &[f32; N_TILE] = r[i * stride..][..N_TILE].try_into().expect("16 residuals");
+                for k in 0..N_TILE {
+                    v[k] += r[k];
                 }
             }
             if relu {
-                for v in v.iter_mut() {
-                    *v = v.max(0.0);
+                for vk in v.iter_mut() {
+                    *vk = vk.max(0.0);
                 }
             }
             if let Some(d) = dst.as_deref_mut() {
-                for (d, v) in d[i * stride..i * stride + N_TILE].iter_mut().zip(&v) {
-                    d.write(*v);
+                let d: &mut [MaybeUninit<f32>; N_TILE] = (&mut d[i * stride..][..N_TILE]).try_into().expect("16 outputs");
+                for k in 0..N_TILE {
+                    d[k].write(v[k]);
                 }
             }
             if let Some(d16) = dst16.as_deref_mut() {
-                for (r, v) in d16[i * stride..i * stride + N_TILE].iter_mut().zip(&v) {
-                    r.write(f32_to_bf16(*v));
+                let d16: &mut [MaybeUninit<u16>; N_TILE] = (&mut d16[i * stride..][..N_TILE]).try_into().expect("16 outputs");
+                for k in 0..N_TILE {
+                    d16[k].write(f32_to_bf16(v[k]));
                 }
             }
         }
