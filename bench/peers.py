@@ -291,6 +291,7 @@ def main():
         for name, fn in runners.items():  # warm-up once, outside the timing
             fn()
         for r in range(args.rounds):
+            marks = {k: len(v) for k, v in samples.items()}
             order = engines[r % len(engines):] + engines[:r % len(engines)]
             for e in order:
                 if e == "surgscene":
@@ -310,7 +311,7 @@ def main():
                         samples["torch-heads"] += timed(torch_heads, args.iters)
                         samples["torch-whole"] += timed(torch_whole, args.iters)
             for k, v in samples.items():
-                by_round[k][r] = v[sum(len(x) for x in by_round[k][:r]):]
+                by_round[k][r] = v[marks[k]:]
             log(f"  round {r + 1}/{args.rounds}: " + ", ".join(
                 f"{k} {statistics.median(v):.1f}" for k, v in samples.items() if v))
         med = {k: statistics.median(v) for k, v in samples.items() if v}

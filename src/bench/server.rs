@@ -503,7 +503,7 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
                     }
                 };
                 // As `serve` does by default: the streams' first frames are not its cold ones.
-                crate::cli::serve::warm_up(&model, 3);
+                crate::engine::warmup::warm_up_and_log(&model, crate::engine::warmup::DEFAULT_WARMUP_FRAMES);
                 let cfg = crate::server::ServerConfig { addr: "127.0.0.1:0".parse().expect("loopback"), data_dir, ..Default::default() };
                 let server = crate::server::Server::bind(Arc::new(model), cfg).await?;
                 let addr = server.local_addr();

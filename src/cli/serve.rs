@@ -30,7 +30,7 @@ pub struct Args {
     /// Synthetic 1280×1024 frames run through the model before the server listens, so the
     /// first camera frames are not its slowest (a fresh process fills its buffers over its first
     /// frames). 0: listen at once.
-    #[arg(long, env = "SURGSCENE_WARMUP_FRAMES", default_value_t = 3)]
+    #[arg(long, env = "SURGSCENE_WARMUP_FRAMES", default_value_t = crate::engine::warmup::DEFAULT_WARMUP_FRAMES)]
     pub warmup_frames: usize,
     /// Address to listen on (default 127.0.0.1:8080).
     #[arg(long, env = "SURGSCENE_ADDR")]
@@ -158,7 +158,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let weights = cfg.weights.clone().unwrap_or_else(default_weights_dir);
     let model = load_model(&weights, args.precision).with_context(|| format!("loading the model from {}", weights.display()))?;
     let precision = model.info().precision;
-    warm_up(&*model, args.warmup_frames);
+    crate::engine::warmup::warm_up_and_log(&*model, args.warmup_frames);
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async move {
         let demo_token = if args.demo { first_api_key(&cfg)? } else { None };
@@ -187,18 +187,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         result
     })
-}
-
-/// `frames` warm-up frames (`engine::warmup`), logged; a frame the model refuses is a warning,
-/// not a reason to stop (real frames may still be served).
-pub fn warm_up(model: &dyn FrameModel, frames: usize) {
-    if frames == 0 {
-        return;
-    }
-    match crate::engine::warmup::warm_up(model, frames, crate::engine::warmup::WARMUP_FRAME) {
-        Ok(w) => tracing::info!(frames, first_ms = %format!("{:.1}", w.frames_ms[0]), last_ms = %format!("{:.1}", w.frames_ms[frames - 1]), "warmed up"),
-        Err(e) => eprintln!("warning: {e:#}"),
-    }
 }
 
 /// Where a local client reaches a server bound to `addr` (a wildcard bind means loopback).

@@ -12,6 +12,9 @@ use std::time::Instant;
 use super::model::{FrameInput, FrameModel};
 use crate::bench::input::{synthetic_frame, Encoding};
 
+/// Warm-up frames `serve` runs by default (`--warmup-frames`): a fresh process's first two or
+/// three frames run 15–60 % slower than later ones (`bench model --samples`, log entry 44).
+pub const DEFAULT_WARMUP_FRAMES: usize = 3;
 /// Camera frame size of the warm-up frames: EndoVis18's.
 pub const WARMUP_FRAME: (u32, u32) = (1280, 1024);
 /// Boxes per warm-up frame: tissue and two instruments.
@@ -42,6 +45,18 @@ pub fn warm_up(model: &dyn FrameModel, frames: usize, size: (u32, u32)) -> anyho
         frames_ms.push(start.elapsed().as_secs_f64() * 1e3);
     }
     Ok(WarmUp { frames_ms })
+}
+
+/// [`warm_up`] at [`WARMUP_FRAME`], logged; a frame the model refuses is a warning, not a
+/// reason to stop (real frames may still be served). For the servers (`serve`, `bench server`).
+pub fn warm_up_and_log(model: &dyn FrameModel, frames: usize) {
+    if frames == 0 {
+        return;
+    }
+    match warm_up(model, frames, WARMUP_FRAME) {
+        Ok(w) => tracing::info!(frames, first_ms = %format!("{:.1}", w.frames_ms[0]), last_ms = %format!("{:.1}", w.frames_ms[frames - 1]), "warmed up"),
+        Err(e) => eprintln!("warning: {e:#}"),
+    }
 }
 
 #[cfg(test)]

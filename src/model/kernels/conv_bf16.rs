@@ -423,7 +423,6 @@ impl ConvWeights {
         // go to `acc`.
         unsafe {
             amx::load_config(&cfg);
-            let mut pending: Option<(usize, &[Segment], usize)> = None;
             for (w, &(nt, pair)) in items.iter().enumerate() {
                 let two_n = nt + 1 < n_tiles;
                 let b0 = tiles.tiles.as_ptr().add(nt * k_tiles * B_TILE_LEN);
@@ -439,17 +438,16 @@ impl ConvWeights {
                         amx::step(a0.add(ka), a1.add(ka), a_stride, b0.add(kb), b1.add(kb), two_m, two_n);
                     }
                 }
-                let buf = w % 2;
                 // While the tile unit works through this unit's products, the vector units run
-                // the previous unit's epilogue.
-                if let Some((pnt, ppair, pbuf)) = pending.take() {
-                    finish(pnt, ppair, &acc[pbuf]);
+                // the previous unit's epilogue (unit w's accumulators go to `acc[w % 2]`).
+                if w > 0 {
+                    let (pnt, ppair) = items[w - 1];
+                    finish(pnt, ppair, &acc[(w - 1) % 2]);
                 }
-                amx::store_accumulators(acc[buf].0.as_mut_ptr());
-                pending = Some((nt, pair, buf));
+                amx::store_accumulators(acc[w % 2].0.as_mut_ptr());
             }
-            if let Some((pnt, ppair, pbuf)) = pending {
-                finish(pnt, ppair, &acc[pbuf]);
+            if let Some(&(nt, pair)) = items.last() {
+                finish(nt, pair, &acc[(items.len() - 1) % 2]);
             }
             amx::release();
         }
