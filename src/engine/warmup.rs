@@ -10,7 +10,7 @@
 use std::time::Instant;
 
 use super::model::{FrameInput, FrameModel};
-use crate::bench::input::{synthetic_frame, Encoding};
+use crate::protocol::BoxInput;
 
 /// Warm-up frames `serve` runs by default (`--warmup-frames`): a fresh process's first two or
 /// three frames run 15–60 % slower than later ones (`bench model --samples`, log entry 44).
@@ -33,18 +33,38 @@ pub fn warm_up(model: &dyn FrameModel, frames: usize, size: (u32, u32)) -> anyho
     if frames == 0 {
         return Ok(WarmUp { frames_ms: vec![] });
     }
-    // One scene, rendered once (the same frame each time warms the same buffers).
-    let synthetic = synthetic_frame(size.0, size.1, WARMUP_BOXES, Encoding::Ppm, 0, 0, &model.info().node_classes)?;
-    let image = image::load_from_memory(&synthetic.encoded)?.into_rgb8();
+    let (image, boxes) = warmup_frame(size, &model.info().node_classes)?;
     let mut frames_ms = Vec::with_capacity(frames);
     for i in 0..frames {
-        let mut frame = FrameInput::new(image.clone(), synthetic.boxes.clone());
+        let mut frame = FrameInput::new(image.clone(), boxes.clone());
         let start = Instant::now();
         let answer = model.prepare(&mut frame).and_then(|()| model.infer_batch(std::slice::from_ref(&frame)).remove(0));
         answer.map_err(|e| anyhow::anyhow!("warm-up frame {} of {frames}: the model refused it: {e}", i + 1))?;
         frames_ms.push(start.elapsed().as_secs_f64() * 1e3);
     }
     Ok(WarmUp { frames_ms })
+}
+
+/// The warm-up frame: a plain gradient (what it shows does not matter, only its size; the
+/// project's scene renderer added ≈ 0.9 s to a release build's start for a 1280×1024 frame), the tissue box over the whole
+/// frame, then instrument boxes of a quarter frame each.
+fn warmup_frame((w, h): (u32, u32), classes: &[String]) -> anyhow::Result<(image::RgbImage, Vec<BoxInput>)> {
+    if classes.len() < 2 {
+        anyhow::bail!("warm-up: the model has {} node classes; a frame needs tissue + one instrument", classes.len());
+    }
+    if w < 4 || h < 4 {
+        anyhow::bail!("warm-up: frame size {w}x{h} is too small");
+    }
+    let image = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, 96]));
+    let full = [0.0, 0.0, (w - 1) as f64, (h - 1) as f64];
+    let mut boxes = vec![BoxInput { label: classes[0].clone(), bbox: full }];
+    for i in 1..WARMUP_BOXES {
+        let (bw, bh) = (w / 4, h / 4);
+        let (x0, y0) = ((i as u32 * w / 3).min(w - bw), (i as u32 * h / 3).min(h - bh));
+        let label = classes[1 + (i - 1) % (classes.len() - 1)].clone();
+        boxes.push(BoxInput { label, bbox: [x0 as f64, y0 as f64, (x0 + bw - 1) as f64, (y0 + bh - 1) as f64] });
+    }
+    Ok((image, boxes))
 }
 
 /// [`warm_up`] at [`WARMUP_FRAME`], logged; a frame the model refuses is a warning, not a
