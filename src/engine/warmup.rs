@@ -4,8 +4,8 @@
 //! packs lazily over its first frames, which then run slower than every later one (the default
 //! model in bf16: 24 ms for the first frame, 12–19 ms from the third on; docs/PERFORMANCE.md log
 //! entry 44). Served cold, those are the first frames of the first stream, and over a session
-//! they sit among its slowest — its p99. Warmed, the first camera frame runs as fast as the
-//! hundredth.
+//! they sit among its slowest — its p99. Warmed, the first camera frame finds the pools filled
+//! and the buffers mapped.
 
 use std::time::Instant;
 
@@ -46,8 +46,8 @@ pub fn warm_up(model: &dyn FrameModel, frames: usize, size: (u32, u32)) -> anyho
 }
 
 /// The warm-up frame: a plain gradient (what it shows does not matter, only its size; the
-/// project's scene renderer added ≈ 0.9 s to a release build's start for a 1280×1024 frame), the tissue box over the whole
-/// frame, then instrument boxes of a quarter frame each.
+/// project's scene renderer added ≈ 0.9 s to a release build's start for a 1280×1024 frame),
+/// the tissue box over the whole frame, then instrument boxes of a quarter frame each.
 fn warmup_frame((w, h): (u32, u32), classes: &[String]) -> anyhow::Result<(image::RgbImage, Vec<BoxInput>)> {
     if classes.len() < 2 {
         anyhow::bail!("warm-up: the model has {} node classes; a frame needs tissue + one instrument", classes.len());
