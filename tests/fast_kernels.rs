@@ -18,7 +18,7 @@ use surgscene::model::extractor::ConvBackend;
 use surgscene::model::init::init_model;
 use surgscene::model::extractor::Precision;
 use surgscene::model::kernels::amx::{self, bf16_to_f32, f32_to_bf16};
-use surgscene::model::kernels::{conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+use surgscene::model::kernels::{conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc, Residual};
 
 const TOL: f32 = 1e-4;
 
@@ -116,7 +116,7 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
         });
         for (relu, with_res, out_pad) in EPILOGUES {
             let resp = PaddedNhwc::from_nchw(&res, out_pad).unwrap();
-            let ep = Epilogue { residual: with_res.then_some(&resp), relu };
+            let ep = Epilogue { residual: with_res.then_some(Residual::F32(&resp)), relu };
             let got = match &xb {
                 Some(xb) => {
                     let got = fast.forward_bf16(xb, ep, out_pad).unwrap();
@@ -132,6 +132,9 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
                         assert_eq!(rounded.geometry(), want16.geometry());
                         assert!(rounded.values() == want16.values(), "case {i}: the epilogue's bf16 copy differs from rounding the output");
                     }
+                    if with_res {
+                        check_bf16_residual(&format!("case {i}"), &res, out_pad, |r| fast.forward_bf16_to(xb, Epilogue { residual: Some(r), relu }, out_pad, Bf16Outputs::Both).unwrap());
+                    }
                     got
                 }
                 None => fast.forward(&xin, ep, out_pad).unwrap(),
@@ -143,6 +146,18 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
             assert_eq!(border_max(&got), 0.0, "case {i}: non-zero border");
         }
     }
+}
+
+/// A bf16 residual (the bf16 trunk's residual stream) adds exactly what an f32 residual of the
+/// same values adds: `run` with `res` rounded to bf16, given once as a bf16 map and once as an
+/// f32 map of the rounded values, writes the same bits into both outputs.
+fn check_bf16_residual(name: &str, res: &Tensor, out_pad: usize, run: impl Fn(Residual) -> (Option<PaddedNhwc>, Option<Bf16Map>)) {
+    let rounded = PaddedNhwc::from_nchw(&round_bf16(res), out_pad).unwrap();
+    let res16 = Bf16Map::from_f32(&rounded);
+    let (want, want16) = run(Residual::F32(&rounded));
+    let (got, got16) = run(Residual::Bf16(&res16));
+    assert!(got.unwrap().data == want.unwrap().data, "{name}: a bf16 residual adds other values than the same residual in f32");
+    assert!(got16.unwrap().values() == want16.unwrap().values(), "{name}: bf16 residual: the rounded output differs");
 }
 
 #[test]
@@ -177,10 +192,17 @@ fn conv_without_bias_and_shape_errors() {
     assert!(e.contains("border"), "{e}");
     let bad = PaddedNhwc::zeros(1, 5, 6, 8, 1);
     let e = fast
-        .forward(&PaddedNhwc::zeros(1, 6, 6, 16, 1), Epilogue { residual: Some(&bad), relu: false }, 1)
+        .forward(&PaddedNhwc::zeros(1, 6, 6, 16, 1), Epilogue { residual: Some(Residual::F32(&bad)), relu: false }, 1)
         .unwrap_err()
         .to_string();
     assert!(e.contains("residual"), "{e}");
+    // The f32 conv adds f32 residuals only.
+    let res16 = Bf16Map::from_f32(&PaddedNhwc::zeros(1, 6, 6, 8, 1));
+    let e = fast
+        .forward(&PaddedNhwc::zeros(1, 6, 6, 16, 1), Epilogue { residual: Some(Residual::Bf16(&res16)), relu: false }, 1)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bf16 residual"), "{e}");
 }
 
 #[test]
@@ -195,8 +217,9 @@ fn depthwise_matches_the_candle_cbs_kernel() {
         let base = depthwise3x3(&x, &k).unwrap().broadcast_add(&bias.reshape((1, c, 1, 1)).unwrap()).unwrap();
         let resp = PaddedNhwc::from_nchw(&res, 1).unwrap();
         let xp = PaddedNhwc::from_nchw(&x, 1).unwrap();
-        let ep = Epilogue { residual: Some(&resp), relu: true };
+        let ep = Epilogue { residual: Some(Residual::F32(&resp)), relu: true };
         let got = dw.forward(&xp, ep, 1).unwrap();
+        check_bf16_residual(&format!("depthwise {b}×{c}×{h}×{w}"), &res, 1, |r| dw.forward_to(&xp, Epilogue { residual: Some(r), relu: true }, 1, Bf16Outputs::Both).unwrap());
         assert_eq!(border_max(&got), 0.0, "depthwise border");
         // Both maps in one pass: the same f32 output and its exact bf16 rounding; the bf16 map
         // alone: the same rounding.
@@ -393,7 +416,8 @@ fn smoothed_bf16_unit_equals_conv_then_depthwise() {
         let dw = DepthwiseWeights::from_kernel(&rand(&[c.cout, 1, 3, 3]), &rand(&[c.cout])).unwrap();
         let (oh, ow) = conv.out_size(c.h, c.w).unwrap();
         let res = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cout, oh, ow]), 1).unwrap();
-        for ep in [Epilogue { residual: Some(&res), relu: true }, Epilogue::default()] {
+        check_bf16_residual(&name, &res.to_nchw(&cpu()).unwrap(), 1, |r| conv_smoothed::forward_bf16_smoothed(&conv, &dw, &xb, Epilogue { residual: Some(r), relu: true }, 1, Bf16Outputs::Both).unwrap());
+        for ep in [Epilogue { residual: Some(Residual::F32(&res)), relu: true }, Epilogue::default()] {
             let y = conv.forward_bf16(&xb, Epilogue::default(), 1).unwrap();
             let (want, want16) = dw.forward_to(&y, ep, 1, Bf16Outputs::Both).unwrap();
             let (want, want16) = (want.unwrap(), want16.unwrap());
@@ -419,7 +443,7 @@ fn smoothed_bf16_unit_equals_conv_then_depthwise() {
     assert!(e.contains("channels"), "{e}");
     let dw = DepthwiseWeights::from_kernel(&rand(&[32, 1, 3, 3]), &rand(&[32])).unwrap();
     let bad = PaddedNhwc::zeros(1, 7, 8, 32, 1);
-    let e = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &x, Epilogue { residual: Some(&bad), relu: false }, 1, Bf16Outputs::Both).err().expect("a residual mismatch").to_string();
+    let e = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &x, Epilogue { residual: Some(Residual::F32(&bad)), relu: false }, 1, Bf16Outputs::Both).err().expect("a residual mismatch").to_string();
     assert!(e.contains("residual"), "{e}");
 }
 
@@ -445,12 +469,14 @@ fn pooled_bf16_stem_equals_conv_then_max_pool() {
         let ep = Epilogue { residual: None, relu: true };
         let y = conv.forward_bf16(&xb, ep, 1).unwrap();
         let (want, want16) = pool::max_pool_3x3_s2_and_round(&y, 1).unwrap();
-        for round in [true, false] {
-            let (got, got16) = conv_pooled::forward_bf16_pooled(&conv, &xb, ep, 1, round).unwrap();
-            assert!(got.data == want.data, "{name}: f32 map differs");
-            assert_eq!(got16.is_some(), round, "{name}");
+        for outputs in [Bf16Outputs::F32, Bf16Outputs::Bf16, Bf16Outputs::Both] {
+            let (got, got16) = conv_pooled::forward_bf16_pooled(&conv, &xb, ep, 1, outputs).unwrap();
+            assert_eq!((got.is_some(), got16.is_some()), (outputs != Bf16Outputs::Bf16, outputs != Bf16Outputs::F32), "{name}: {outputs:?}");
+            if let Some(got) = got {
+                assert!(got.data == want.data, "{name}: f32 map differs");
+            }
             if let Some(got16) = got16 {
-                assert!(got16.values() == want16.values(), "{name}: bf16 map differs");
+                assert!(got16.values() == want16.values(), "{name}: {outputs:?}: bf16 map differs");
             }
         }
     }
@@ -458,7 +484,7 @@ fn pooled_bf16_stem_equals_conv_then_max_pool() {
     let mut conv = ConvWeights::from_oihw(&rand(&[16, 16, 3, 3]), None, 1, 1).unwrap();
     conv.enable_bf16().unwrap();
     let res = PaddedNhwc::zeros(1, 8, 8, 16, 1);
-    let e = conv_pooled::forward_bf16_pooled(&conv, &x, Epilogue { residual: Some(&res), relu: true }, 1, true).err().expect("a residual").to_string();
+    let e = conv_pooled::forward_bf16_pooled(&conv, &x, Epilogue { residual: Some(Residual::F32(&res)), relu: true }, 1, Bf16Outputs::Both).err().expect("a residual").to_string();
     assert!(e.contains("residual"), "{e}");
 }
 
@@ -482,7 +508,7 @@ fn bf16_needs_sixteen_channel_outputs_and_a_matching_map() {
     let e = w.forward_bf16(&Bf16Map::from_f32(&narrow), Epilogue::default(), 1).unwrap_err().to_string();
     assert!(e.contains("border"), "{e}");
     let res = PaddedNhwc::zeros(1, 8, 9, 16, 1);
-    let e = w.forward_bf16(&Bf16Map::from_f32(&x), Epilogue { residual: Some(&res), relu: false }, 1).unwrap_err().to_string();
+    let e = w.forward_bf16(&Bf16Map::from_f32(&x), Epilogue { residual: Some(Residual::F32(&res)), relu: false }, 1).unwrap_err().to_string();
     assert!(e.contains("residual"), "{e}");
 }
 

@@ -7,7 +7,7 @@ use candle_core::{bail, Device, Result, Tensor};
 use super::cifar_resnet::{BasicBlock, CifarResNet18};
 use super::conv_bn::ConvBn;
 use super::imagenet_resnet::ImageNetResNet18;
-use crate::model::kernels::{conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc};
+use crate::model::kernels::{conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc, Residual};
 
 /// Conv → [CBS depthwise] → + bias, with the epilogue after the last linear op.
 struct FastUnit {
@@ -67,8 +67,8 @@ impl FastUnit {
     }
 }
 
-/// One activation map as its consumers need it: f32 (f32 convs, residuals, the max-pool, the
-/// trunk's output), bf16 (the input of bf16 convs), or both. Dropping the f32 copy of a map
+/// One activation map as its consumers need it: f32 (f32 convs, f32 residuals, the max-pool,
+/// the trunk's output), bf16 (the input of bf16 convs, bf16 residuals), or both. Dropping the f32 copy of a map
 /// only bf16 convs read (a block's inner map) saves writing it; the bf16 values are the same
 /// either way, so the answers do not change.
 struct Act {
@@ -95,6 +95,16 @@ impl Act {
         self.f32.as_ref().ok_or_else(|| candle_core::Error::Msg("fast extractor: an f32 map was needed but only its bf16 copy was kept".into()))
     }
 
+    /// This map as a residual: its bf16 copy where `bf16`, else its f32 values.
+    fn residual(&self, bf16: bool) -> Result<Residual<'_>> {
+        if bf16 {
+            let b = self.bf16.as_ref().ok_or_else(|| candle_core::Error::Msg("fast extractor: a bf16 residual was needed but only the f32 map was kept".into()))?;
+            Ok(Residual::Bf16(b))
+        } else {
+            Ok(Residual::F32(self.f32()?))
+        }
+    }
+
     fn into_f32(self) -> Result<PaddedNhwc> {
         self.f32.ok_or_else(|| candle_core::Error::Msg("fast extractor: the trunk's output was not kept in f32".into()))
     }
@@ -116,26 +126,39 @@ impl FastBlock {
     }
 
     /// Every map between blocks has a border of 1: what the 3×3 convs read as padding. `want`:
-    /// the forms of the output the next block (or the trunk's end) reads.
+    /// the forms of the output the next block (or the trunk's end) reads. Where conv2 computes
+    /// in bf16 it adds the residual in bf16 too: the identity residual is then the bf16 map
+    /// conv1 reads anyway, and no map between blocks is kept in f32 (half the bytes of the
+    /// memory-bound residual add; docs/PERFORMANCE.md, log entry 47).
     fn forward(&self, x: &Act, want: Want) -> Result<Act> {
         let inner = Want { f32: !self.conv2.reads_bf16(), bf16: self.conv2.reads_bf16() };
         let h = self.conv1.forward(x, Epilogue { residual: None, relu: true }, 1, inner)?;
+        let bf16_residual = self.adds_bf16_residual();
         let s;
         let residual = match &self.shortcut {
             Some(sc) => {
-                s = sc.forward(x, Epilogue::default(), 1, Want { f32: true, bf16: false })?.into_f32()?;
-                &s
+                s = sc.forward(x, Epilogue::default(), 1, Want { f32: !bf16_residual, bf16: bf16_residual })?;
+                s.residual(bf16_residual)?
             }
-            None => x.f32()?,
+            None => x.residual(bf16_residual)?,
         };
         self.conv2.forward(&h, Epilogue { residual: Some(residual), relu: true }, 1, want)
     }
 
     /// The forms of its input this block reads: bf16 where conv1 or the shortcut computes in
-    /// bf16, f32 where one of them does not, and f32 for the identity residual.
+    /// bf16 or where the identity residual is added in bf16, f32 where one of them does not.
     fn input_wants(&self) -> Want {
         let units = || [Some(&self.conv1), self.shortcut.as_ref()].into_iter().flatten();
-        Want { f32: self.shortcut.is_none() || units().any(|u| !u.reads_bf16()), bf16: units().any(FastUnit::reads_bf16) }
+        let identity = self.shortcut.is_none();
+        Want {
+            f32: units().any(|u| !u.reads_bf16()) || (identity && !self.adds_bf16_residual()),
+            bf16: units().any(FastUnit::reads_bf16) || (identity && self.adds_bf16_residual()),
+        }
+    }
+
+    /// Whether conv2 adds the residual in bf16: wherever it computes in bf16.
+    fn adds_bf16_residual(&self) -> bool {
+        self.conv2.reads_bf16()
     }
 
     fn units_mut(&mut self) -> impl Iterator<Item = &mut FastUnit> {
@@ -144,7 +167,8 @@ impl FastBlock {
 }
 
 /// Arithmetic of the fast convolutions: f32 throughout, or bf16 products with f32
-/// accumulation on AMX (opt-in; see `kernels::conv_bf16`).
+/// accumulation on AMX, every map between convs (the residual stream included) rounded to
+/// bf16 (opt-in; see `kernels::conv_bf16` and `FastBlock::forward`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Precision {
     F32,
@@ -228,11 +252,12 @@ impl FastResNet18 {
         let mut h = match self.stem_kind {
             // The stem's own output feeds only the max-pool (f32).
             // In bf16 the conv and the pool run together in row bands (the stem's 21 MB map at
-            // 640×512 stays in cache), with the same values (`conv_pooled`).
+            // 640×512 stays in cache), with the same values (`conv_pooled`), and the pool's map
+            // is written only in the forms the first block reads.
             Stem::ImageNet if self.stem.cbs.is_none() && x.bf16.is_some() && self.stem.conv.has_bf16() => {
                 let xb = x.bf16.as_ref().expect("checked just above");
-                let (f32, bf16) = conv_pooled::forward_bf16_pooled(&self.stem.conv, xb, stem_ep, 1, first_wants.bf16)?;
-                Act { f32: Some(f32), bf16 }
+                let (f32, bf16) = conv_pooled::forward_bf16_pooled(&self.stem.conv, xb, stem_ep, 1, Bf16Outputs::new(first_wants.f32, first_wants.bf16))?;
+                Act { f32, bf16 }
             }
             Stem::ImageNet => {
                 let y = self.stem.forward(&x, stem_ep, 1, output)?.into_f32()?;

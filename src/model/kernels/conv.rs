@@ -147,14 +147,15 @@ impl ConvWeights {
     /// zero-fill pass over a multi-MB map that does not fit in cache is as slow as a copy).
     pub fn forward(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
         let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
+        let residual = ep.residual.map(|r| r.f32("fast conv")).transpose()?;
         let geometry = (x.batch, oh, ow, self.cout, out_pad);
         let mut out = PaddedNhwc::unfilled(x.batch, oh, ow, self.cout, out_pad);
         let dst = SendPtr(out.ptr());
         let implicit = self.uses_implicit(x, out_pad);
         if implicit {
-            self.forward_implicit(x, ep, dst);
+            self.forward_implicit(x, residual, ep.relu, dst);
         } else {
-            self.forward_im2col(x, ep, dst, geometry);
+            self.forward_im2col(x, residual, ep.relu, dst, geometry);
         }
         // SAFETY: the implicit path wrote every flat position from the first interior pixel to
         // the last (side borders between them included), the im2col path every interior pixel;
@@ -180,11 +181,9 @@ impl ConvWeights {
         }
         let (oh, ow) = self.out_size(h, w)?;
         if let Some(r) = ep.residual {
-            if (r.batch, r.h, r.w, r.c, r.pad) != (batch, oh, ow, self.cout, out_pad) {
-                bail!(
-                    "fast conv: residual is {}×{}×{}×{} (pad {}), the output {batch}×{oh}×{ow}×{} (pad {out_pad})",
-                    r.batch, r.h, r.w, r.c, r.pad, self.cout
-                );
+            let (rb, rh, rw, rc, rp) = r.geometry();
+            if (rb, rh, rw, rc, rp) != (batch, oh, ow, self.cout, out_pad) {
+                bail!("fast conv: residual is {rb}×{rh}×{rw}×{rc} (pad {rp}), the output {batch}×{oh}×{ow}×{} (pad {out_pad})", self.cout);
             }
         }
         Ok((oh, ow))
@@ -199,7 +198,7 @@ impl ConvWeights {
 
     /// Into the output map (border 1, the input's geometry) at `dst`: every flat position from
     /// its first interior pixel to its last.
-    fn forward_implicit(&self, x: &PaddedNhwc, ep: Epilogue, dst: SendPtr) {
+    fn forward_implicit(&self, x: &PaddedNhwc, residual: Option<&PaddedNhwc>, relu: bool, dst: SendPtr) {
         let (wp, cin, cout) = (x.wp(), self.cin, self.cout);
         // Flat padded positions m: the output of m goes to m + wp + 1, its tap row dy starts at
         // input position m + dy·wp. The last two positions would only be junk and read past
@@ -208,7 +207,7 @@ impl ConvWeights {
         let base = (wp + 1) * cout;
         let tile = Self::tile_rows(m_total);
         let bias = self.bias.as_deref();
-        let res = ep.residual.map(|r| &r.data[base..base + m_total * cout]);
+        let res = residual.map(|r| &r.data[base..base + m_total * cout]);
         let xin = x.data.as_ptr() as usize;
         let w = self.w.as_ptr() as usize;
         (0..m_total.div_ceil(tile)).into_par_iter().for_each(|t| {
@@ -227,13 +226,13 @@ impl ConvWeights {
             }
             // SAFETY: the GEMMs above wrote all of these values; this task's alone.
             let out = unsafe { std::slice::from_raw_parts_mut(out, rows * cout) };
-            apply_in_place(out, cout, bias, res.map(|r| &r[m0 * cout..(m0 + rows) * cout]), ep.relu);
+            apply_in_place(out, cout, bias, res.map(|r| &r[m0 * cout..(m0 + rows) * cout]), relu);
         });
     }
 
     /// Into the output map of `geometry` (batch, h, w, channels, border) at `dst`: every
     /// interior pixel.
-    fn forward_im2col(&self, x: &PaddedNhwc, ep: Epilogue, dst: SendPtr, (_, oh, ow, cout, op): (usize, usize, usize, usize, usize)) {
+    fn forward_im2col(&self, x: &PaddedNhwc, residual: Option<&PaddedNhwc>, relu: bool, dst: SendPtr, (_, oh, ow, cout, op): (usize, usize, usize, usize, usize)) {
         let (cin, k, s) = (self.cin, self.k, self.stride);
         let kk = self.kk();
         let m_total = x.batch * oh * ow;
@@ -271,8 +270,8 @@ impl ConvWeights {
                     let o = ((b * ohp + oy + op) * owp + ox + op) * cout;
                     // SAFETY: pixels (b, oy, ox..ox+len) belong to this tile only, inside the map.
                     let dst = unsafe { std::slice::from_raw_parts_mut(dst.at(o).cast::<MaybeUninit<f32>>(), len * cout) };
-                    let res = ep.residual.map(|rm| &rm.data[o..o + len * cout]);
-                    apply_into(dst, &acc[r * cout..(r + len) * cout], bias, res, ep.relu);
+                    let res = residual.map(|rm| &rm.data[o..o + len * cout]);
+                    apply_into(dst, &acc[r * cout..(r + len) * cout], bias, res, relu);
                     r += len;
                 }
             },

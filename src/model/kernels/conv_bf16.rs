@@ -31,7 +31,7 @@ use rayon::prelude::*;
 use super::amx::{self, f32_to_bf16, TileConfig};
 use super::buffers::BF16_MAPS;
 use super::conv::{ConvWeights, SendPtr};
-use super::epilogue::Epilogue;
+use super::epilogue::{Epilogue, ResidualRun};
 use super::nhwc::{fill_border, PaddedNhwc, Unfilled};
 use super::simd::simd_fn;
 
@@ -410,7 +410,7 @@ impl ConvWeights {
                     // inside the maps (this function's contract).
                     let d = dst.map(|p| unsafe { std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<f32>>(), len) });
                     let d16 = dst16.map(|p| unsafe { std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len) });
-                    let res = ep.residual.map(|rm| &rm.data[o + n0..o + n0 + len]);
+                    let res = ep.residual.map(|r| r.run(o + n0, len));
                     let t = si * 2 + q;
                     store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
                 }
@@ -576,7 +576,7 @@ simd_fn! {
     /// `act(acc + bias + res)`, written to `dst[i·stride..][..16]` and rounded to `dst16` at
     /// the same place (each where given; the maps' interiors are not initialised before).
     #[allow(clippy::too_many_arguments)]
-    fn store_tile(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, stride: usize, acc: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, relu: bool, rows: usize) {
+    fn store_tile(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, stride: usize, acc: &[f32], bias: Option<&[f32]>, res: Option<ResidualRun>, relu: bool, rows: usize) {
         // Rows as fixed-size arrays: each step below is one vector operation with the row in a
         // register. Over slices of run-time length the bias went through a 4-wide loop and the
         // row through the stack between steps (log entry 45).
@@ -590,7 +590,7 @@ simd_fn! {
                 }
             }
             if let Some(r) = res {
-                let r: &[f32; N_TILE] = r[i * stride..][..N_TILE].try_into().expect("16 residuals");
+                let r: [f32; N_TILE] = r.load(i * stride);
                 for k in 0..N_TILE {
                     v[k] += r[k];
                 }

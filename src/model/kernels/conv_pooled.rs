@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use super::conv::{ConvWeights, SendPtr};
-use super::conv_bf16::{round_to_bf16_into, strip_tasks, zero_window_padding, Bf16Map, SegmentPlan};
+use super::conv_bf16::{round_to_bf16_into, strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs, SegmentPlan};
 use super::epilogue::Epilogue;
 use super::nhwc::PaddedNhwc;
 use super::pool::max_row;
@@ -29,11 +29,11 @@ const SCRATCH_BYTES: usize = 640 << 10;
 /// Strips have at least this many pool rows (each strip recomputes one stem row).
 const MIN_STRIP_ROWS: usize = 8;
 
-/// `max_pool_3x3_s2(conv(x) with ep)` from `xb` (the input rounded to bf16), with the pool's
-/// output rounded to bf16 as well when `round`: the same values as `conv.forward_bf16_to`
-/// (f32 output, border 1) followed by `pool::max_pool_3x3_s2[_and_round]`. `ep` must not add a
-/// residual (the stem has none).
-pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_pad: usize, round: bool) -> Result<(PaddedNhwc, Option<Bf16Map>)> {
+/// `max_pool_3x3_s2(conv(x) with ep)` from `xb` (the input rounded to bf16), as the maps
+/// `outputs` names (the bf16 trunk's first block reads only the rounded one): the same values as
+/// `conv.forward_bf16_to` (f32 output, border 1) followed by `pool::max_pool_3x3_s2[_and_round]`.
+/// `ep` must not add a residual (the stem has none).
+pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_pad: usize, outputs: Bf16Outputs) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
     if ep.residual.is_some() {
         candle_core::bail!("pooled conv: the stem takes no residual");
     }
@@ -54,14 +54,16 @@ pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_p
     let band = ((SCRATCH_BYTES / (row_len * 4)).saturating_sub(1 + 2 * margin) / 2).clamp(1, ph);
     let scratch_rows = 2 * band + 1 + 2 * margin;
 
-    let mut out = PaddedNhwc::unfilled(batch, ph, pw, cout, out_pad);
-    let mut out16 = round.then(|| Bf16Map::unfilled(batch, ph, pw, cout, out_pad));
-    let dst = SendPtr(out.ptr());
+    let mut out = outputs.f32().then(|| PaddedNhwc::unfilled(batch, ph, pw, cout, out_pad));
+    let mut out16 = outputs.bf16().then(|| Bf16Map::unfilled(batch, ph, pw, cout, out_pad));
+    let dst = out.as_mut().map(|u| SendPtr(u.ptr()));
     let dst16 = out16.as_mut().map(|u| SendPtr(u.ptr()));
     let (php, pwp) = (ph + 2 * out_pad, pw + 2 * out_pad);
 
     strip_tasks(batch, ph, MIN_STRIP_ROWS).into_par_iter().for_each(|(b, s0, s1)| {
         let mut scratch = vec![0f32; scratch_rows * row_len];
+        // A pool row in f32 on its way to the bf16 map, where the f32 map is not kept.
+        let mut pooled = if dst.is_none() { vec![MaybeUninit::<f32>::uninit(); pw * cout] } else { Vec::new() };
         let mut y0 = s0;
         while y0 < s1 {
             let y1 = (y0 + band).min(s1);
@@ -81,12 +83,16 @@ pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_p
                 let o = ((b * php + y + out_pad) * pwp + out_pad) * cout;
                 // SAFETY: output row (b, y) is this task's alone (strips do not overlap) and its
                 // interior lies inside both maps (same layout); `max_row` writes all of it.
-                unsafe {
-                    let row = std::slice::from_raw_parts_mut(dst.at(o).cast::<MaybeUninit<f32>>(), pw * cout);
-                    max_row(row, &scratch, src, cout);
-                    if let Some(d16) = dst16 {
+                let row = match dst {
+                    Some(d) => unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<f32>>(), pw * cout) },
+                    None => &mut pooled[..],
+                };
+                max_row(row, &scratch, src, cout);
+                if let Some(d16) = dst16 {
+                    // SAFETY: `max_row` wrote every value of `row`; the bf16 row as above.
+                    unsafe {
                         let row16 = std::slice::from_raw_parts_mut(d16.at(o).cast::<MaybeUninit<u16>>(), pw * cout);
-                        round_to_bf16_into(row16, std::slice::from_raw_parts(dst.at(o), pw * cout));
+                        round_to_bf16_into(row16, std::slice::from_raw_parts(row.as_ptr().cast::<f32>(), pw * cout));
                     }
                 }
             }
@@ -97,7 +103,7 @@ pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_p
         }
     });
     // SAFETY: every output row of every image was written above (the strips cover 0..ph).
-    let out = unsafe { PaddedNhwc::assume_filled(out, batch, ph, pw, cout, out_pad) };
+    let out = out.map(|u| unsafe { PaddedNhwc::assume_filled(u, batch, ph, pw, cout, out_pad) });
     let out16 = out16.map(|u| unsafe { Bf16Map::assume_filled(u, batch, ph, pw, cout, out_pad) });
     Ok((out, out16))
 }

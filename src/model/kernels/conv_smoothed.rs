@@ -40,7 +40,7 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
         bail!("smoothed conv: the depthwise kernel has {} channels, the conv {cout}", dw.c);
     }
     if let Some(r) = ep.residual {
-        if (r.batch, r.h, r.w, r.c, r.pad) != (batch, oh, ow, cout, out_pad) {
+        if r.geometry() != (batch, oh, ow, cout, out_pad) {
             bail!("smoothed conv: residual geometry differs from the output's");
         }
     }

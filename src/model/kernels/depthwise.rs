@@ -7,10 +7,10 @@ use rayon::prelude::*;
 
 use std::mem::MaybeUninit;
 
-use super::amx::f32_to_bf16;
+use super::amx::{bf16_to_f32, f32_to_bf16};
 use super::conv::SendPtr;
 use super::conv_bf16::{Bf16Map, Bf16Outputs};
-use super::epilogue::Epilogue;
+use super::epilogue::{Epilogue, ResidualRun};
 use super::nhwc::PaddedNhwc;
 use super::simd::simd_fn;
 
@@ -56,7 +56,7 @@ impl DepthwiseWeights {
         }
         let (batch, h, w, c) = (x.batch, x.h, x.w, x.c);
         if let Some(r) = ep.residual {
-            if (r.batch, r.h, r.w, r.c, r.pad) != (batch, h, w, c, out_pad) {
+            if r.geometry() != (batch, h, w, c, out_pad) {
                 bail!("fast depthwise: residual geometry differs from the output's");
             }
         }
@@ -91,7 +91,7 @@ impl DepthwiseWeights {
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn write_row(&self, x: &[f32], src: [usize; 3], ep: Epilogue, w: usize, o: usize, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
         let c = self.c;
-        let res = ep.residual.map(|rm| &rm.data[o..o + w * c]);
+        let res = ep.residual.map(|r| r.run(o, w * c));
         // SAFETY: in bounds and this call's alone (the contract).
         let row = dst.map(|d| unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<f32>>(), w * c) });
         let row16 = dst16.map(|d| unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<u16>>(), w * c) });
@@ -107,7 +107,7 @@ simd_fn! {
     /// and stalled on the residual, `perf`, log entry 28). Per value `bias (+ residual)`, then
     /// the nine taps fused multiply-added row by row, then ReLU: the order of the f32 reference.
     #[allow(clippy::too_many_arguments)]
-    fn depthwise_row(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, x: &[f32], src: [usize; 3], taps: &[f32], bias: &[f32], res: Option<&[f32]>, relu: bool, c: usize) {
+    fn depthwise_row(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, x: &[f32], src: [usize; 3], taps: &[f32], bias: &[f32], res: Option<ResidualRun>, relu: bool, c: usize) {
         let w = dst.as_ref().map_or_else(|| dst16.as_ref().map_or(0, |d| d.len()), |d| d.len()) / c;
         // Every read and write below is in bounds: checked here once per row, so the loops
         // index without checks.
@@ -118,7 +118,7 @@ simd_fn! {
             x: src.map(|s| x[s..].as_ptr()),
             taps: taps.as_ptr(),
             bias: bias.as_ptr(),
-            res: res.map(|r| r.as_ptr()),
+            res: res.map(ResidualPtr::new),
             dst: dst.map(|d| d.as_mut_ptr().cast::<f32>()),
             dst16: dst16.map(|d| d.as_mut_ptr().cast::<u16>()),
             relu,
@@ -164,7 +164,7 @@ struct Kernel {
     /// `[9, c]`, tap-major.
     taps: *const f32,
     bias: *const f32,
-    res: Option<*const f32>,
+    res: Option<ResidualPtr>,
     dst: Option<*mut f32>,
     dst16: Option<*mut u16>,
     relu: bool,
@@ -178,6 +178,34 @@ struct Kernel {
 #[inline(always)]
 unsafe fn lane<const N: usize>(p: *const f32, o: usize) -> [f32; N] {
     unsafe { p.add(o).cast::<[f32; N]>().read_unaligned() }
+}
+
+/// Where a row's residual starts, in f32 or bf16 (`epilogue::Residual`).
+#[derive(Clone, Copy)]
+enum ResidualPtr {
+    F32(*const f32),
+    Bf16(*const u16),
+}
+
+impl ResidualPtr {
+    fn new(r: ResidualRun) -> Self {
+        match r {
+            ResidualRun::F32(r) => Self::F32(r.as_ptr()),
+            ResidualRun::Bf16(r) => Self::Bf16(r.as_ptr()),
+        }
+    }
+
+    /// `N` values from `o`, as f32.
+    ///
+    /// # Safety
+    /// In bounds.
+    #[inline(always)]
+    unsafe fn lane<const N: usize>(self, o: usize) -> [f32; N] {
+        match self {
+            Self::F32(p) => unsafe { lane::<N>(p, o) },
+            Self::Bf16(p) => unsafe { p.add(o).cast::<[u16; N]>().read_unaligned() }.map(bf16_to_f32),
+        }
+    }
 }
 
 impl Kernel {
@@ -199,7 +227,7 @@ impl Kernel {
             let mut v = [lane::<N>(self.bias, c0); 4];
             if let Some(r) = self.res {
                 for (p, vp) in v.iter_mut().enumerate() {
-                    let r = lane::<N>(r, (ox + p) * c + c0);
+                    let r = r.lane::<N>((ox + p) * c + c0);
                     for i in 0..N {
                         vp[i] += r[i];
                     }
@@ -246,7 +274,7 @@ impl Kernel {
         unsafe {
             let mut v = lane::<N>(self.bias, c0);
             if let Some(r) = self.res {
-                let r = lane::<N>(r, o);
+                let r = r.lane::<N>(o);
                 for i in 0..N {
                     v[i] += r[i];
                 }
@@ -309,7 +337,7 @@ mod tests {
                     x: [0, 1, 2].map(|dy| x[dy * (w + 2) * c..].as_ptr()),
                     taps: taps.as_ptr(),
                     bias: bias.as_ptr(),
-                    res: with_res.then(|| res.as_ptr()),
+                    res: with_res.then(|| ResidualPtr::F32(res.as_ptr())),
                     dst: Some(d32.as_mut_ptr()),
                     dst16: Some(d16.as_mut_ptr()),
                     relu,

@@ -4,14 +4,82 @@
 
 use std::mem::MaybeUninit;
 
+use super::amx::bf16_to_f32;
+use super::conv_bf16::Bf16Map;
+use super::nhwc::PaddedNhwc;
 use super::simd::simd_fn;
 
 /// The optional parts of the epilogue; the bias belongs to the weights.
 #[derive(Clone, Copy, Default)]
 pub struct Epilogue<'a> {
     /// Added element by element; must have the output's geometry (batch, size, channels, padding).
-    pub residual: Option<&'a super::nhwc::PaddedNhwc>,
+    pub residual: Option<Residual<'a>>,
     pub relu: bool,
+}
+
+/// A residual map, in f32 or rounded to bf16. The bf16 trunk keeps its residual stream in
+/// bf16: the map a block reads as its first conv's input is the very map it adds at its end,
+/// so no f32 copy of it is written or read (half the bytes of a memory-bound add; log entry
+/// 47). The f32 kernels take only f32 residuals; the bf16 ones take either.
+#[derive(Clone, Copy)]
+pub enum Residual<'a> {
+    F32(&'a PaddedNhwc),
+    Bf16(&'a Bf16Map),
+}
+
+impl<'a> Residual<'a> {
+    /// (batch, h, w, channels, border).
+    pub fn geometry(self) -> (usize, usize, usize, usize, usize) {
+        match self {
+            Residual::F32(r) => (r.batch, r.h, r.w, r.c, r.pad),
+            Residual::Bf16(r) => r.geometry(),
+        }
+    }
+
+    /// Values `o .. o + len` of the map's padded layout (the same in both forms).
+    pub(super) fn run(self, o: usize, len: usize) -> ResidualRun<'a> {
+        match self {
+            Residual::F32(r) => ResidualRun::F32(&r.data[o..o + len]),
+            Residual::Bf16(r) => ResidualRun::Bf16(&r.values()[o..o + len]),
+        }
+    }
+
+    /// The f32 map, or an error naming `kernel`, which adds f32 residuals only.
+    pub(super) fn f32(self, kernel: &str) -> candle_core::Result<&'a PaddedNhwc> {
+        match self {
+            Residual::F32(r) => Ok(r),
+            Residual::Bf16(_) => candle_core::bail!("{kernel}: a bf16 residual needs a bf16 kernel; this one adds f32 residuals only"),
+        }
+    }
+}
+
+/// A run of residual values (`Residual::run`).
+#[derive(Clone, Copy)]
+pub(super) enum ResidualRun<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [u16]),
+}
+
+impl ResidualRun<'_> {
+    pub(super) fn len(self) -> usize {
+        match self {
+            ResidualRun::F32(r) => r.len(),
+            ResidualRun::Bf16(r) => r.len(),
+        }
+    }
+
+    /// The `N` values from `i`, widened to f32 (a bf16 value is the top half of an f32).
+    #[inline(always)]
+    pub(super) fn load<const N: usize>(self, i: usize) -> [f32; N] {
+        match self {
+            ResidualRun::F32(r) => r[i..i + N].try_into().expect("N residuals"),
+            ResidualRun::Bf16(r) => {
+                let r: &[u16; N] = r[i..i + N].try_into().expect("N residuals");
+                std::array::from_fn(|k| bf16_to_f32(r[k]))
+            }
+        }
+    }
+
 }
 
 simd_fn! {

@@ -23,5 +23,5 @@ pub use conv::ConvWeights;
 pub use threads::in_pool;
 pub use conv_bf16::{Bf16Map, Bf16Outputs};
 pub use depthwise::DepthwiseWeights;
-pub use epilogue::Epilogue;
+pub use epilogue::{Epilogue, Residual};
 pub use nhwc::PaddedNhwc;
