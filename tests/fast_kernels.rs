@@ -378,7 +378,8 @@ fn bf16_conv_equals_f32_conv_of_rounded_operands() {
         // A flat run shorter than one tile (8 positions: 8-row tiles).
         Case { batch: 2, cin: 16, cout: 16, h: 2, w: 3, k: 3, stride: 1, pad: 1 },
         // Weight tiles over the L2 budget (17 × 3 × 24 tiles of 1 KB): channels outer, 17 tiles
-        // (8 pairs + 1); every case above runs pixels outer.
+        // (8 pairs + 1); every case above runs pixels outer. The weights are 20× the input map,
+        // so the tasks split the output channels (`channel_split`; ranges of 4, the last of 1).
         Case { batch: 1, cin: 256, cout: 272, h: 4, w: 18, k: 3, stride: 1, pad: 1 },
     ];
     check_conv_cases(&cases, round_bf16, 1e-5, true);

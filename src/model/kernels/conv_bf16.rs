@@ -14,7 +14,8 @@
 //!
 //! Work unit: two 16-pixel segments of output rows × two 16-channel output tiles = the four
 //! f32 accumulator tiles; A and B tiles are reloaded per K step (the 2×2 pattern whose rate
-//! `bench::peak` measures). Rows of the output are split across rayon tasks. Within a task the
+//! `bench::peak` measures). Rows of the output are split across rayon tasks, or output
+//! channels where the weights outweigh the input map (`channel_split`). Within a task the
 //! units run pixels outer when all the weight tiles fit in L2 (each input run is then read
 //! once, and a pixel's channels are written together), channels outer otherwise. Each unit's
 //! epilogue (bias, residual, ReLU, the bf16 rounding) runs one unit late: after the next
@@ -216,6 +217,10 @@ impl Bf16Tiles {
     fn k_tiles(&self, k: usize) -> usize {
         k * self.chunks
     }
+
+    fn bytes(&self) -> usize {
+        self.tiles.len * 2
+    }
 }
 
 impl ConvWeights {
@@ -305,11 +310,20 @@ impl ConvWeights {
 
     fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, plan: &SegmentPlan, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
         let threads = rayon::current_num_threads().max(1);
+        let n_tiles = self.cout / N_TILE;
+        if let Some(ranges) = channel_split(n_tiles, tiles.bytes(), x.values().len() * 2, 4 * threads) {
+            ranges.into_par_iter().for_each(|nts| {
+                // SAFETY: the tasks write disjoint output channels (`channel_split`) of every
+                // pixel; otherwise as below.
+                unsafe { self.run_segments(tiles, x, ep, plan.rows, &plan.segments, nts, dst, dst16) }
+            });
+            return;
+        }
         plan.tasks(4 * threads).into_par_iter().for_each(|segs| {
             // SAFETY: the plan's tasks write disjoint pixels of both maps (`SegmentPlan::tasks`),
             // whose interiors `dst` / `dst16` point at; `tiles` was made by `enable_bf16`, which
             // checked AMX.
-            unsafe { self.run_segments(tiles, x, ep, plan.rows, segs, dst, dst16) }
+            unsafe { self.run_segments(tiles, x, ep, plan.rows, segs, 0..n_tiles, dst, dst16) }
         });
     }
 
@@ -356,7 +370,7 @@ impl ConvWeights {
         let window = SendPtr(scratch.as_mut_ptr().wrapping_offset(-base));
         // SAFETY: the caller's conditions, and every chosen segment writes inside `scratch`
         // (asserted), which this call holds exclusively.
-        unsafe { self.run_segments(tiles, xb, ep, plan.rows, segs, Some(window), None) };
+        unsafe { self.run_segments(tiles, xb, ep, plan.rows, segs, 0..self.cout / N_TILE, Some(window), None) };
     }
 
     /// The bf16 weight tiles, or an error naming what is missing.
@@ -364,17 +378,18 @@ impl ConvWeights {
         self.bf16.as_ref().ok_or_else(|| candle_core::Error::Msg("bf16 convolution: call enable_bf16 first".into()))
     }
 
-    /// The segments `segs` (an even number, or all of a plan's last ones) on this thread, into
-    /// `dst` / `dst16` at each segment's output offset.
+    /// The segments `segs` (an even number, or all of a plan's last ones) on this thread, for
+    /// the 16-channel output tiles `nts` (an even start), into `dst` / `dst16` at each segment's
+    /// output offset.
     ///
     /// # Safety
     /// AMX is available (`tiles` came from `enable_bf16`); `x` is the map the segments were
-    /// planned for; every output offset of every segment (`o .. o + (rows - 1)·cout + cout`) lies
-    /// inside the memory `dst` / `dst16` address, and no other thread writes those pixels now.
+    /// planned for; `nts` lies within the conv's tiles; every output offset of every segment
+    /// (`o .. o + (rows - 1)·cout + cout`) lies inside the memory `dst` / `dst16` address, and
+    /// no other thread writes those pixels' channels of `nts` now.
     #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn run_segments(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, m_rows: usize, segs: &[Segment], dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
+    pub(super) unsafe fn run_segments(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, m_rows: usize, segs: &[Segment], nts: std::ops::Range<usize>, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
         let (cout, s, k) = (self.cout, self.stride, self.k);
-        let n_tiles = cout / N_TILE;
         let k_tiles = tiles.k_tiles(k);
         let chunks = tiles.chunks;
         // Byte strides: between the A rows of neighbouring output pixels, and between kernel rows.
@@ -389,19 +404,19 @@ impl ConvWeights {
         }
         cfg.set(4, m_rows, K_CHUNK * 2).set(5, m_rows, K_CHUNK * 2).set(6, K_CHUNK / 2, N_TILE * 4).set(7, K_CHUNK / 2, N_TILE * 4);
 
-        let pixels_outer = n_tiles * k_tiles * B_TILE_LEN * 2 <= B_RESIDENT_BYTES;
+        let pixels_outer = nts.len() * k_tiles * B_TILE_LEN * 2 <= B_RESIDENT_BYTES;
         // This call's work units in order: (first of its two N tiles, its segment pair).
         let items: Vec<(usize, &[Segment])> = if pixels_outer {
-            segs.chunks(2).flat_map(|p| (0..n_tiles).step_by(2).map(move |nt| (nt, p))).collect()
+            segs.chunks(2).flat_map(|p| nts.clone().step_by(2).map(move |nt| (nt, p))).collect()
         } else {
-            (0..n_tiles).step_by(2).flat_map(|nt| segs.chunks(2).map(move |p| (nt, p))).collect()
+            nts.clone().step_by(2).flat_map(|nt| segs.chunks(2).map(move |p| (nt, p))).collect()
         };
         // Two sets of accumulators: one unit's, stored for its deferred epilogue, and the next's.
         let mut acc = [AccTiles([0f32; 4 * M_TILE * N_TILE]), AccTiles([0f32; 4 * M_TILE * N_TILE])];
         // The epilogue of one unit: its accumulators (in `acc`) + bias (+ residual), ReLU, into
         // the maps.
         let finish = |nt: usize, pair: &[Segment], acc: &AccTiles| {
-            let two_n = nt + 1 < n_tiles;
+            let two_n = nt + 1 < nts.end;
             for (si, &Segment { o, .. }) in pair.iter().enumerate() {
                 for q in 0..if two_n { 2 } else { 1 } {
                     let n0 = (nt + q) * N_TILE;
@@ -424,7 +439,7 @@ impl ConvWeights {
         unsafe {
             amx::load_config(&cfg);
             for (w, &(nt, pair)) in items.iter().enumerate() {
-                let two_n = nt + 1 < n_tiles;
+                let two_n = nt + 1 < nts.end;
                 let b0 = tiles.tiles.as_ptr().add(nt * k_tiles * B_TILE_LEN);
                 let b1 = b0.add(k_tiles * B_TILE_LEN);
                 let two_m = pair.len() == 2;
@@ -479,6 +494,21 @@ pub(super) fn strip_tasks(batch: usize, rows: usize, min_rows: usize) -> Vec<(us
     let strips = (4 * threads).div_ceil(batch).min(rows.div_ceil(min_rows)).max(1);
     let per_strip = rows.div_ceil(strips);
     (0..batch).flat_map(|b| (0..rows).step_by(per_strip).map(move |s0| (b, s0, (s0 + per_strip).min(rows)))).collect()
+}
+
+/// Where a conv's weight tiles outweigh its input map by 2× or more (the narrow, wide stages:
+/// 512 channels at 640×512 have 4.7 MB of weights against a 0.4 MB map), tasks take output
+/// channels instead of pixels, as ranges of N tiles (even starts): each task then streams only
+/// its share of the weights, once, instead of every task streaming all of them for its rows.
+/// Measured alone, one process, alternating (log entry 48): 512→512 at 20×16 −10 to −14 %,
+/// 256→512 stride 2 −11 to −18 %; at 1.6× (256 channels at 640×512) nothing, so 2×.
+fn channel_split(n_tiles: usize, weight_bytes: usize, input_bytes: usize, tasks: usize) -> Option<Vec<std::ops::Range<usize>>> {
+    if n_tiles < 4 || weight_bytes < 2 * input_bytes {
+        return None;
+    }
+    let pairs = n_tiles.div_ceil(2);
+    let per = pairs.div_ceil(tasks.clamp(1, pairs));
+    Some((0..pairs).step_by(per).map(|p0| 2 * p0..(2 * (p0 + per)).min(n_tiles)).collect())
 }
 
 /// A run of `SegmentPlan::rows` output pixels computed as one A tile: where its A rows start
@@ -621,6 +651,25 @@ mod tests {
     use candle_core::{Device, Tensor};
 
     use super::*;
+
+    /// Channel tasks cover every output tile once, start on even tiles (pairs stay together),
+    /// and are used only where the weights are at least twice the input map.
+    #[test]
+    fn channel_split_covers_every_tile_once_in_pairs() {
+        assert_eq!(channel_split(32, 4 << 20, 1 << 20, 8).map(|r| r.len()), Some(8));
+        for (n_tiles, tasks) in [(32, 8), (17, 8), (4, 8), (5, 2), (9, 1), (16, 3)] {
+            let ranges = channel_split(n_tiles, 2, 1, tasks).expect("weights ≥ 2× the input");
+            assert!(ranges.len() <= tasks.max(1), "{n_tiles} tiles, {tasks} tasks: {ranges:?}");
+            let mut next = 0;
+            for r in &ranges {
+                assert!(r.start == next && r.start % 2 == 0 && r.end > r.start, "{n_tiles} tiles, {tasks} tasks: {ranges:?}");
+                next = r.end;
+            }
+            assert_eq!(next, n_tiles, "{n_tiles} tiles, {tasks} tasks: {ranges:?}");
+        }
+        assert!(channel_split(32, 3, 2, 8).is_none(), "weights under 2× the input: rows split");
+        assert!(channel_split(3, 100, 1, 8).is_none(), "fewer than 4 tiles: rows split");
+    }
 
     /// Every interior output value of every image is in some segment, the flat plan is taken
     /// exactly where the grids line up, and no task separates a tied segment from the one
