@@ -14,6 +14,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use surgscene::model::config::{ModelConfig, Variant};
 use surgscene::model::extractor::conv_bn::depthwise3x3;
+use surgscene::model::extractor::roi_align;
 use surgscene::model::extractor::ConvBackend;
 use surgscene::model::init::init_model;
 use surgscene::model::extractor::Precision;
@@ -542,4 +543,27 @@ fn bf16_extractor_stays_close_to_f32_and_switches_back() {
         let back = model.extractor.features(&input, &boxes, (160, 128), false).unwrap();
         assert_eq!(rel_diff(&back, &f32_feats), 0.0, "{variant:?}: f32 again after switching back");
     }
+}
+
+/// The fast frame path hands RoIAlign the NHWC map's pixel rows (`PaddedNhwc::to_rows`) instead
+/// of an NCHW map it would transpose back: the same operand, so the same features bit for bit.
+#[test]
+fn roi_align_on_pixel_rows_equals_roi_align_on_the_nchw_map() {
+    for (b, c, h, w) in [(1, 16, 5, 7), (2, 8, 3, 4)] {
+        let x = rand(&[b, c, h, w]);
+        let p = PaddedNhwc::from_nchw(&x, 1).unwrap();
+        let rows = p.to_rows(&cpu()).unwrap();
+        assert_eq!(rows.dims(), [b * h * w, c]);
+        let want = x.permute((0, 2, 3, 1)).unwrap().reshape((b * h * w, c)).unwrap();
+        assert_eq!(rel_diff(&rows, &want), 0.0, "rows {b}×{c}×{h}×{w}");
+    }
+    let x = rand(&[1, 32, 6, 9]);
+    let rows = PaddedNhwc::from_nchw(&x, 1).unwrap().to_rows(&cpu()).unwrap();
+    let rois = [[0.0f32, 0.0, 288.0, 192.0], [12.5, 30.0, 200.0, 150.5], [250.0, 100.0, 290.0, 190.0]];
+    let want = roi_align::roi_features(&x.squeeze(0).unwrap(), &rois, 1.0 / 32.0, 4, 2).unwrap();
+    let got = roi_align::roi_features_rows(&rows, (6, 9), &rois, 1.0 / 32.0, 4, 2).unwrap();
+    let (want, got) = (want.flatten_all().unwrap().to_vec1::<f32>().unwrap(), got.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    assert!(want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "RoIAlign on rows differs");
+    let e = roi_align::roi_features_rows(&rows, (6, 8), &rois, 1.0 / 32.0, 4, 2).unwrap_err().to_string();
+    assert!(e.contains("6×8"), "{e}");
 }

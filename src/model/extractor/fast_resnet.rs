@@ -282,8 +282,13 @@ impl FastResNet18 {
         pool::global_avg_pool(&self.trunk(x)?, device)
     }
 
-    /// ImageNet variant: the stride-32 map `[B, C, H/32, W/32]`, for RoIAlign.
-    pub fn feature_map(&self, x: &Tensor, device: &Device) -> Result<Tensor> {
-        self.trunk(x)?.to_nchw(device)
+    /// ImageNet variant: the stride-32 map as RoIAlign reads it, pixel rows `[H/32 · W/32, C]`
+    /// of one image, and its size `(H/32, W/32)`.
+    pub fn feature_rows(&self, x: &Tensor, device: &Device) -> Result<(Tensor, (usize, usize))> {
+        let map = self.trunk(x)?;
+        if map.batch != 1 {
+            bail!("fast extractor: feature rows are for one image, got a batch of {}", map.batch);
+        }
+        Ok((map.to_rows(device)?, (map.h, map.w)))
     }
 }

@@ -183,13 +183,16 @@ impl Extractor {
             Extractor::Crop { fast: Some(f), .. } if !train => f.pooled(input, input.device()),
             Extractor::Crop { net, .. } => net.forward_t(input, train),
             Extractor::Frame { net, cfg, fast } => {
-                let map = match fast {
-                    Some(f) if !train => f.feature_map(input, input.device())?,
-                    _ => net.forward_t(input, train)?,
-                }
-                .squeeze(0)?;
                 let rois = frame_rois(boxes, frame_wh, cfg.frame_size);
-                roi_align::roi_features(&map, &rois, 1.0 / 32.0, cfg.roi_size, cfg.roi_sampling_ratio)
+                let (scale, out, ratio) = (1.0 / 32.0, cfg.roi_size, cfg.roi_sampling_ratio);
+                match fast {
+                    // The NHWC map's pixels are RoIAlign's rows as they are.
+                    Some(f) if !train => {
+                        let (rows, hw) = f.feature_rows(input, input.device())?;
+                        roi_align::roi_features_rows(&rows, hw, &rois, scale, out, ratio)
+                    }
+                    _ => roi_align::roi_features(&net.forward_t(input, train)?.squeeze(0)?, &rois, scale, out, ratio),
+                }
             }
         }
     }

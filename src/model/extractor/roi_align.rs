@@ -76,13 +76,28 @@ pub fn sampling_matrix(
 /// RoIAlign of `features [C, H, W]` (one frame) → per-bin features `[N, out², C]`.
 pub fn roi_align(features: &Tensor, boxes: &[[f32; 4]], spatial_scale: f32, out: usize, sampling_ratio: usize) -> Result<Tensor> {
     let (c, h, w) = features.dims3()?;
+    let rows = features.reshape((c, h * w))?.t()?.contiguous()?;
+    roi_align_rows(&rows, (h, w), boxes, spatial_scale, out, sampling_ratio)
+}
+
+/// [`roi_align`] of the map given as pixel rows `[H·W, C]` (contiguous; the fast NHWC trunk's
+/// layout, `FastResNet18::feature_rows`): the same product, so the same values bit for bit.
+pub fn roi_align_rows(rows: &Tensor, (h, w): (usize, usize), boxes: &[[f32; 4]], spatial_scale: f32, out: usize, sampling_ratio: usize) -> Result<Tensor> {
+    let (hw, c) = rows.dims2()?;
+    if hw != h * w {
+        candle_core::bail!("roi_align: {hw} pixel rows for a {h}×{w} map");
+    }
     let m = sampling_matrix(boxes, h, w, spatial_scale, out, sampling_ratio);
-    let m = Tensor::from_vec(m, (boxes.len() * out * out, h * w), features.device())?.to_dtype(features.dtype())?;
-    let f = features.reshape((c, h * w))?.t()?;
-    m.matmul(&f.contiguous()?)?.reshape((boxes.len(), out * out, c))
+    let m = Tensor::from_vec(m, (boxes.len() * out * out, h * w), rows.device())?.to_dtype(rows.dtype())?;
+    m.matmul(rows)?.reshape((boxes.len(), out * out, c))
 }
 
 /// RoIAlign averaged over the bins → one vector per box `[N, C]`.
 pub fn roi_features(features: &Tensor, boxes: &[[f32; 4]], spatial_scale: f32, out: usize, sampling_ratio: usize) -> Result<Tensor> {
     roi_align(features, boxes, spatial_scale, out, sampling_ratio)?.mean(1)
+}
+
+/// [`roi_features`] of the map given as pixel rows (see [`roi_align_rows`]).
+pub fn roi_features_rows(rows: &Tensor, hw: (usize, usize), boxes: &[[f32; 4]], spatial_scale: f32, out: usize, sampling_ratio: usize) -> Result<Tensor> {
+    roi_align_rows(rows, hw, boxes, spatial_scale, out, sampling_ratio)?.mean(1)
 }

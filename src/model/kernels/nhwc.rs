@@ -111,6 +111,20 @@ impl PaddedNhwc {
         Tensor::from_vec(v, (b, c, h, w), device)
     }
 
+    /// The interior pixels as rows `[B·H·W, C]` (NHWC without the border): RoIAlign's operand,
+    /// which the NCHW map would only be transposed back into.
+    pub fn to_rows(&self, device: &Device) -> Result<Tensor> {
+        let (b, h, w, c) = (self.batch, self.h, self.w, self.c);
+        let mut v = Vec::with_capacity(b * h * w * c);
+        for img in 0..b {
+            for y in 0..h {
+                let o = self.offset(img, y + self.pad, self.pad);
+                v.extend_from_slice(&self.data[o..o + w * c]);
+            }
+        }
+        Tensor::from_vec(v, (b * h * w, c), device)
+    }
+
     /// Zero the border of every image: stages that compute over the flat padded grid leave
     /// junk there.
     pub fn zero_border(&mut self) {
