@@ -567,3 +567,25 @@ fn roi_align_on_pixel_rows_equals_roi_align_on_the_nchw_map() {
     let e = roi_align::roi_features_rows(&rows, (6, 8), &rois, 1.0 / 32.0, 4, 2).unwrap_err().to_string();
     assert!(e.contains("6×8"), "{e}");
 }
+
+/// The input's one layout change, from a tensor in any layout (read in place): each pixel's
+/// channels land in the padded NHWC interior,
+/// the border stays zero, and the bf16 map built straight from the tensor is the rounding of
+/// the f32 one.
+#[test]
+fn nchw_input_lands_in_the_padded_maps() {
+    let x = rand(&[2, 3, 5, 7]);
+    // The model's input: a view of HWC pixels (each row one run), and another view.
+    let hwc = rand(&[2, 5, 7, 3]).permute((0, 3, 1, 2)).unwrap();
+    let transposed = rand(&[2, 3, 7, 5]).transpose(2, 3).unwrap();
+    assert!(!hwc.is_contiguous() && !transposed.is_contiguous());
+    for (name, t) in [("contiguous", &x), ("hwc view", &hwc), ("transposed", &transposed)] {
+        let p = PaddedNhwc::from_nchw(t, 3).unwrap();
+        assert_eq!((p.batch, p.h, p.w, p.c, p.pad), (2, 5, 7, 3, 3));
+        assert_eq!(border_max(&p), 0.0, "{name}: border");
+        assert_eq!(rel_diff(&p.to_nchw(&cpu()).unwrap(), t), 0.0, "{name}: values");
+        let b = Bf16Map::from_nchw(t, 3).unwrap();
+        assert_eq!(b.geometry(), (2, 5, 7, 3, 3));
+        assert!(b.values() == Bf16Map::from_f32(&p).values(), "{name}: bf16 map differs from rounding the f32 one");
+    }
+}

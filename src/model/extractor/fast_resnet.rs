@@ -245,7 +245,8 @@ impl FastResNet18 {
 
     fn trunk_here(&self, x: &Tensor) -> Result<PaddedNhwc> {
         let stem_in = Want { f32: !self.stem.reads_bf16(), bf16: self.stem.reads_bf16() };
-        let x = Act::from_f32(PaddedNhwc::from_nchw(x, self.stem.conv.padding)?, stem_in);
+        let pad = self.stem.conv.padding;
+        let x = if stem_in.f32 { Act::from_f32(PaddedNhwc::from_nchw(x, pad)?, stem_in) } else { Act { f32: None, bf16: Some(Bf16Map::from_nchw(x, pad)?) } };
         let output = Want { f32: true, bf16: false };
         let first_wants = self.blocks.first().map_or(output, FastBlock::input_wants);
         let stem_ep = Epilogue { residual: None, relu: true };

@@ -33,7 +33,7 @@ use super::amx::{self, f32_to_bf16, TileConfig};
 use super::buffers::BF16_MAPS;
 use super::conv::{ConvWeights, SendPtr};
 use super::epilogue::{Epilogue, ResidualRun};
-use super::nhwc::{fill_border, PaddedNhwc, Unfilled};
+use super::nhwc::{fill_border, nchw_into_padded, with_nchw_values, PaddedNhwc, Unfilled};
 use super::simd::simd_fn;
 
 /// Weight tiles up to this size (half of a Sapphire Rapids core's L2) run pixels outer: each
@@ -114,6 +114,15 @@ impl Bf16Map {
         const CHUNK: usize = 1 << 14;
         map.data.as_mut_slice()[..x.data.len()].par_chunks_mut(CHUNK).zip(x.data.par_chunks(CHUNK)).for_each(|(d, s)| round_to_bf16(d, s));
         map
+    }
+
+    /// From a `[B, C, H, W]` f32 tensor, rounded: `from_f32(&PaddedNhwc::from_nchw(t, pad))`
+    /// without the f32 map (the bf16 stems read only this).
+    pub fn from_nchw(t: &candle_core::Tensor, pad: usize) -> Result<Self> {
+        let (b, c, h, w) = t.dims4()?;
+        let mut map = Self::zeros(b, h, w, c, pad);
+        with_nchw_values(t, |src, st| nchw_into_padded(src, st, (b, c, h, w), pad, map.data.as_mut_slice(), f32_to_bf16))?;
+        Ok(map)
     }
 
     /// All zero (border, interior and slack).

@@ -79,19 +79,8 @@ impl PaddedNhwc {
     /// From a contiguous-or-not `[B, C, H, W]` f32 tensor (the one layout change at the start).
     pub fn from_nchw(t: &Tensor, pad: usize) -> Result<Self> {
         let (b, c, h, w) = t.dims4()?;
-        // NHWC on candle's side, then one parallel copy into the padded rows.
-        let src = t.permute((0, 2, 3, 1))?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let mut out = Self::zeros(b, h, w, c, pad);
-        let (wp, row) = (out.wp(), w * c);
-        let hp = out.hp();
-        out.data.par_chunks_mut(wp * c).enumerate().for_each(|(r, dst)| {
-            let (img, y) = (r / hp, r % hp);
-            if y < pad || y >= pad + h {
-                return;
-            }
-            let s = ((img * h) + (y - pad)) * row;
-            dst[pad * c..pad * c + row].copy_from_slice(&src[s..s + row]);
-        });
+        with_nchw_values(t, |src, st| nchw_into_padded(src, st, (b, c, h, w), pad, &mut out.data, |v| v))?;
         Ok(out)
     }
 
@@ -130,6 +119,56 @@ impl PaddedNhwc {
     pub fn zero_border(&mut self) {
         fill_border(&mut self.data, (self.batch, self.h, self.w, self.c, self.pad), 0.0);
     }
+}
+
+/// The f32 values of a `[B, C, H, W]` tensor as `f` reads them: a slice and the strides of
+/// the four axes in it. Borrowed from the tensor's CPU storage in whatever layout it has (the
+/// model's input is a `permute` view of HWC pixels); other dtypes or devices are copied once.
+pub(crate) fn with_nchw_values<R>(t: &Tensor, f: impl FnOnce(&[f32], [usize; 4]) -> R) -> Result<R> {
+    if t.dtype() == candle_core::DType::F32 {
+        let (storage, layout) = t.storage_and_layout();
+        if let candle_core::Storage::Cpu(cpu) = &*storage {
+            let strides: [usize; 4] = layout.stride().try_into().map_err(|_| candle_core::Error::Msg("expected a 4-d tensor".into()))?;
+            return Ok(f(&cpu.as_slice::<f32>()?[layout.start_offset()..], strides));
+        }
+    }
+    let (_, c, h, w) = t.dims4()?;
+    let v = t.to_dtype(candle_core::DType::F32)?.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?;
+    Ok(f(&v, [c * h * w, h * w, w, 1]))
+}
+
+/// The `[B, C, H, W]` values `src` (axis strides `st`) into the interior of a zero-bordered
+/// padded NHWC buffer `dst` of that geometry, through `convert`: one pass, output rows in
+/// parallel. From the model's input, a view of HWC pixels, each row is one straight run;
+/// other layouts are gathered value by value. It replaced candle's `permute(0, 2, 3, 1)` +
+/// `contiguous` + `to_vec1` + a copy into the border: three passes where the view was already
+/// HWC, and for a contiguous NCHW tensor a strided copy of 4.4 ms at 640×512 and 29 ms at
+/// 1280×1024 (log entry 50).
+pub(crate) fn nchw_into_padded<E: Send>(src: &[f32], st: [usize; 4], (b, c, h, w): (usize, usize, usize, usize), pad: usize, dst: &mut [E], convert: impl Fn(f32) -> E + Sync) {
+    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+    let last = (b.max(1) - 1) * st[0] + (c.max(1) - 1) * st[1] + (h.max(1) - 1) * st[2] + (w.max(1) - 1) * st[3];
+    assert!(b * c * h * w == 0 || src.len() > last, "nchw_into_padded: source too short");
+    assert!(dst.len() >= b * hp * wp * c, "nchw_into_padded: destination too short");
+    let hwc_rows = st[1] == 1 && st[3] == c;
+    dst[..b * hp * wp * c].par_chunks_mut(wp * c).enumerate().for_each(|(r, row)| {
+        let (img, y) = (r / hp, r % hp);
+        if y < pad || y >= pad + h {
+            return;
+        }
+        let base = img * st[0] + (y - pad) * st[2];
+        let row = &mut row[pad * c..(pad + w) * c];
+        if hwc_rows {
+            for (d, &v) in row.iter_mut().zip(&src[base..base + w * c]) {
+                *d = convert(v);
+            }
+        } else {
+            for (x, px) in row.chunks_exact_mut(c).enumerate() {
+                for (ch, d) in px.iter_mut().enumerate() {
+                    *d = convert(src[base + ch * st[1] + x * st[3]]);
+                }
+            }
+        }
+    });
 }
 
 /// Set the border pixels (the first and last `pad` rows, and the first and last `pad` columns
