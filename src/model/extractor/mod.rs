@@ -165,7 +165,10 @@ impl Extractor {
                 for b in boxes {
                     all.extend(resize::crop_resize(image, *b, s));
                 }
-                Tensor::from_vec(unit_range(&all), (boxes.len(), s, s, 3), device)?.permute((0, 3, 1, 2))?.contiguous()
+                // A view of the HWC pixels, as for a frame: the fast trunk reads it in place, row
+                // by row (`PaddedNhwc::from_nchw`); a contiguous NCHW copy cost a strided pass of
+                // ≈ 4 ms for six crops (log entry 51).
+                Tensor::from_vec(unit_range(&all), (boxes.len(), s, s, 3), device)?.permute((0, 3, 1, 2))
             }
             Extractor::Frame { cfg, .. } => {
                 let (w, h) = image.dimensions();
