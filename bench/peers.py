@@ -284,7 +284,8 @@ def main():
             torch_heads, torch_whole = run_heads, run_whole
 
         samples = {e: [] for e in engines}
-        samples.update({"surgscene-heads": [], "surgscene-whole": [], "torch-heads": [], "torch-whole": []})
+        samples.update({"surgscene-heads": [], "surgscene-whole": [], "torch-heads": [], "torch-whole": [],
+                        "surgscene-pipeline": [], "surgscene-bf16-pipeline": []})
         # Each round's samples too: engines run back to back within a round, so a ratio of two
         # engines' medians in the same round cancels the host's slower drifts (render_md).
         by_round = {k: [[] for _ in range(args.rounds)] for k in samples}
@@ -297,14 +298,18 @@ def main():
                 if e == "surgscene":
                     js = first if r == 0 else surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters,
                                                             args.surgscene_warmup, ["--no-peaks", "--samples"])[0]
-                    samples["surgscene"] += js["samples"]["extractor"]
+                    # The extractor alone, back to back, as every peer here is timed; inside the
+                    # frame pipeline (heads in between) kept beside it.
+                    samples["surgscene"] += js["samples"].get("extractor_alone", js["samples"]["extractor"])
+                    samples["surgscene-pipeline"] += js["samples"]["extractor"]
                     samples["surgscene-heads"] += js["samples"]["heads"]
                     samples["surgscene-whole"] += js["samples"]["model_total"]
                 elif e == "surgscene-bf16":
                     js = first_bf16 if r == 0 else surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters,
                                                                  args.surgscene_warmup,
                                                                  ["--no-peaks", "--samples", "--dtype", "bf16"])[0]
-                    samples["surgscene-bf16"] += js["samples"]["extractor"]
+                    samples["surgscene-bf16"] += js["samples"].get("extractor_alone", js["samples"]["extractor"])
+                    samples["surgscene-bf16-pipeline"] += js["samples"]["extractor"]
                 elif e in runners:
                     samples[e] += timed(runners[e], args.iters)
                     if e == "torch" and torch_heads is not None:
@@ -375,6 +380,11 @@ def render_md(o):
         pctb = f" ({100 * gfb / p['amx_bf16']:.0f}%)" if gfb and p.get("amx_bf16") else ""
         lines.append(f"| {r['title']} | {r['gflop']:.1f} | {fmt(s)} | {fmt(sb)} | {fmt(m.get('torch'))} | {fmt(m.get('ort'))} | "
                      f"{fmt(m.get('ov-f32'))} | {fmt(m.get('ov-bf16'))} | {ratio} | {rbf} | {fmt(gf)}{pct} | {fmt(gfb)}{pctb} |")
+    lines += ["", "surgscene's columns time the extractor alone, back to back on the same input, as the peers are "
+              "timed (`bench model`'s `extractor_alone`). Inside the frame pipeline, with the heads running between "
+              "two frames, the same extractor took (medians, ms): "
+              + "; ".join(f"{r['title']}: f32 {fmt(r['medians_ms'].get('surgscene-pipeline'))}, bf16 "
+                          f"{fmt(r['medians_ms'].get('surgscene-bf16-pipeline'))}" for r in o["workloads"].values()) + "."]
     lines += ["", "### The same run read three ways", "",
               "On a shared host one engine's median can move by half between runs. Besides the ratio of medians "
               "above: the ratio of each engine's fastest iteration (best of), and the median over rounds of the "

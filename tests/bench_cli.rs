@@ -6,8 +6,8 @@ use std::process::Command;
 
 use serde_json::Value;
 
-const STAGES: [&str; 10] =
-    ["decode", "crop_resize", "extractor", "caption_encoder", "beam_search", "graph", "heads", "serialise", "model_total", "total"];
+const STAGES: [&str; 11] =
+    ["decode", "crop_resize", "extractor", "extractor_alone", "caption_encoder", "beam_search", "graph", "heads", "serialise", "model_total", "total"];
 
 fn bench(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_surgscene"))

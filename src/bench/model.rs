@@ -58,12 +58,16 @@ pub struct ModelBenchOptions {
 /// Per-stage order statistics (ms). `crop_resize` is the model's `preprocess` (crops + resize
 /// to 224² for `crop`, the whole-frame resize for `frame`); `heads` = caption encoder + beam
 /// search + graph of the same iteration; `model_total` includes validation; `total` is one
-/// iteration end to end (decode → serialised JSON).
+/// iteration end to end (decode → serialised JSON). `extractor_alone`: the extractor on the
+/// same input again and again after those iterations, nothing in between — how the peers of
+/// `bench/compare.sh` are timed; in the pipeline the heads run between two frames and evict
+/// the extractor's weights and maps from the caches (log entry 53).
 #[derive(Debug, Clone, Serialize)]
 pub struct Stages {
     pub decode: Summary,
     pub crop_resize: Summary,
     pub extractor: Summary,
+    pub extractor_alone: Summary,
     pub caption_encoder: Summary,
     pub beam_search: Summary,
     pub graph: Summary,
@@ -74,11 +78,12 @@ pub struct Stages {
 }
 
 impl Stages {
-    pub fn rows(&self) -> [(&'static str, &Summary); 10] {
+    pub fn rows(&self) -> [(&'static str, &Summary); 11] {
         [
             ("decode", &self.decode),
             ("crop_resize", &self.crop_resize),
             ("extractor", &self.extractor),
+            ("extractor_alone", &self.extractor_alone),
             ("caption_encoder", &self.caption_encoder),
             ("beam_search", &self.beam_search),
             ("graph", &self.graph),
@@ -286,11 +291,29 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
         }
         caption = report.caption;
     }
+    // The extractor alone, back to back on the same input, as the peers are timed.
+    {
+        let limits = crate::server::limits::Limits::default();
+        let image = crate::server::limits::check_image(&frame.encoded, &limits)
+            .and_then(|checked| crate::server::limits::decode(&checked, &limits))
+            .map_err(|e| anyhow::anyhow!("decoding the benchmark frame: {}", e.message))?;
+        let bxs: Vec<[i64; 4]> = model.validate(&image, &frame.boxes)?.iter().map(|b| b.bbox).collect();
+        let input = model.extractor.preprocess(&image, &bxs, &model.device)?;
+        let wh = image.dimensions();
+        for i in 0..o.warmup + o.iters {
+            let t = Instant::now();
+            std::hint::black_box(model.extractor.features(&input, &bxs, wh, false)?);
+            if i >= o.warmup {
+                samples.entry("extractor_alone").or_default().push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
     let s = |k: &str| Summary::of(&samples[k]).expect("iters ≥ 1");
     let stages = Stages {
         decode: s("decode"),
         crop_resize: s("crop_resize"),
         extractor: s("extractor"),
+        extractor_alone: s("extractor_alone"),
         caption_encoder: s("caption_encoder"),
         beam_search: s("beam_search"),
         graph: s("graph"),
