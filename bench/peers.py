@@ -6,7 +6,7 @@ are read into the PyTorch reference model of tests/reference/ (written from the 
 extractor is exported to ONNX from it, and the SAME input (the tensor surgscene's own
 preprocessing produced, saved by `surgscene bench model --save-io`) is run by:
 
-  surgscene    `surgscene bench model --json --samples` (its `extractor` / `heads` / `model_total` stages)
+  surgscene    `surgscene bench model --json --samples` (its `extractor_alone` / `extractor` / `heads` / `model_total` stages)
   surgscene-bf16  the same with `--dtype bf16` (AMX bf16 convolutions; extractor stage only)
   torch        PyTorch eager, f32 (the reference model as written: BN unfolded, NCHW)
   ort          ONNX Runtime, CPU EP, f32, all graph optimisations
