@@ -252,15 +252,18 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
     let (model, origin, weights_bytes) = build_model(o)?;
     let frame = synthetic_frame(o.frame.0, o.frame.1, o.boxes, o.encoding, o.seed, 0, &model.config.node_classes)?;
 
+    // The server's own header check and decoder (JPEG/PNG via `image`, PPM by one copy).
+    let limits = crate::server::limits::Limits::default();
+    let decode_frame = || {
+        crate::server::limits::check_image(&frame.encoded, &limits)
+            .and_then(|checked| crate::server::limits::decode(&checked, &limits))
+            .map_err(|e| anyhow::anyhow!("decoding the benchmark frame: {}", e.message))
+    };
     let mut samples: HashMap<&'static str, Vec<f64>> = HashMap::new();
     let mut caption = String::new();
     for i in 0..o.warmup + o.iters {
         let t0 = Instant::now();
-        // The server's own header check and decoder (JPEG/PNG via `image`, PPM by one copy).
-        let limits = crate::server::limits::Limits::default();
-        let image = crate::server::limits::check_image(&frame.encoded, &limits)
-            .and_then(|checked| crate::server::limits::decode(&checked, &limits))
-            .map_err(|e| anyhow::anyhow!("decoding the benchmark frame: {}", e.message))?;
+        let image = decode_frame()?;
         let decode = t0.elapsed().as_secs_f64() * 1e3;
         let report = model.infer(&image, &frame.boxes).map_err(|e| anyhow::anyhow!("the model refused the benchmark frame: {e}"))?;
         let t = Instant::now();
@@ -293,10 +296,7 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
     }
     // The extractor alone, back to back on the same input, as the peers are timed.
     {
-        let limits = crate::server::limits::Limits::default();
-        let image = crate::server::limits::check_image(&frame.encoded, &limits)
-            .and_then(|checked| crate::server::limits::decode(&checked, &limits))
-            .map_err(|e| anyhow::anyhow!("decoding the benchmark frame: {}", e.message))?;
+        let image = decode_frame()?;
         let bxs: Vec<[i64; 4]> = model.validate(&image, &frame.boxes)?.iter().map(|b| b.bbox).collect();
         let input = model.extractor.preprocess(&image, &bxs, &model.device)?;
         let wh = image.dimensions();

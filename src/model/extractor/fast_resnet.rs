@@ -68,9 +68,9 @@ impl FastUnit {
 }
 
 /// One activation map as its consumers need it: f32 (f32 convs, f32 residuals, the max-pool,
-/// the trunk's output), bf16 (the input of bf16 convs, bf16 residuals), or both. Dropping the f32 copy of a map
-/// only bf16 convs read (a block's inner map) saves writing it; the bf16 values are the same
-/// either way, so the answers do not change.
+/// the trunk's output), bf16 (the input of bf16 convs, bf16 residuals), or both. Dropping the
+/// f32 copy of a map only bf16 readers use (a block's inner map; in bf16 every map between
+/// blocks) saves writing it; the bf16 values are the same either way.
 struct Act {
     f32: Option<PaddedNhwc>,
     bf16: Option<Bf16Map>,
@@ -246,7 +246,12 @@ impl FastResNet18 {
     fn trunk_here(&self, x: &Tensor) -> Result<PaddedNhwc> {
         let stem_in = Want { f32: !self.stem.reads_bf16(), bf16: self.stem.reads_bf16() };
         let pad = self.stem.conv.padding;
-        let x = if stem_in.f32 { Act::from_f32(PaddedNhwc::from_nchw(x, pad)?, stem_in) } else { Act { f32: None, bf16: Some(Bf16Map::from_nchw(x, pad)?) } };
+        // A bf16 stem reads only the rounded input: made straight from the tensor.
+        let x = if stem_in.f32 {
+            Act::from_f32(PaddedNhwc::from_nchw(x, pad)?, stem_in)
+        } else {
+            Act { f32: None, bf16: Some(Bf16Map::from_nchw(x, pad)?) }
+        };
         let output = Want { f32: true, bf16: false };
         let first_wants = self.blocks.first().map_or(output, FastBlock::input_wants);
         let stem_ep = Epilogue { residual: None, relu: true };

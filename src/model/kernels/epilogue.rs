@@ -79,7 +79,6 @@ impl ResidualRun<'_> {
             }
         }
     }
-
 }
 
 simd_fn! {
