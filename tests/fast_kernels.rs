@@ -138,7 +138,16 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
                     }
                     got
                 }
-                None => fast.forward(&xin, ep, out_pad).unwrap(),
+                None => {
+                    // The direct AVX-512 kernel where it applies, and the GEMM fallback always.
+                    assert_eq!(fast.is_direct(), std::arch::is_x86_feature_detected!("avx512f") && c.cout % 16 == 0, "case {i}: which f32 kernel runs");
+                    let gemm = fast.forward_gemm(&xin, ep, out_pad).unwrap();
+                    let want = reference_epilogue(&conv, &bias, &res, with_res, relu);
+                    let d = rel_diff(&gemm.to_nchw(&cpu()).unwrap(), &want);
+                    assert!(d <= tol, "case {i} (relu {relu}, residual {with_res}, out_pad {out_pad}): GEMM path rel diff {d}");
+                    assert_eq!(border_max(&gemm), 0.0, "case {i}: GEMM path: non-zero border");
+                    fast.forward(&xin, ep, out_pad).unwrap()
+                }
             };
             assert_eq!((got.h, got.w, got.c, got.pad), (oh, ow, c.cout, out_pad));
             let want = reference_epilogue(&conv, &bias, &res, with_res, relu);
@@ -174,6 +183,13 @@ fn conv_matches_candle_conv2d_with_fused_epilogue() {
         Case { batch: 2, cin: 3, cout: 16, h: 13, w: 17, k: 7, stride: 2, pad: 3 },
         Case { batch: 3, cin: 3, cout: 8, h: 10, w: 9, k: 3, stride: 1, pad: 1 },
         Case { batch: 1, cin: 8, cout: 8, h: 6, w: 8, k: 3, stride: 1, pad: 0 },
+        // The direct kernel's other shapes: an odd number of 16-channel tiles (the last unit
+        // one tile wide), segments shorter than 12 pixels on a row plan, weights ≥ 2× the input
+        // (tasks split channels), and panels over 1 MB (channels outer within a task).
+        Case { batch: 2, cin: 16, cout: 48, h: 5, w: 30, k: 3, stride: 1, pad: 1 },
+        Case { batch: 2, cin: 32, cout: 32, h: 9, w: 7, k: 3, stride: 2, pad: 1 },
+        Case { batch: 1, cin: 64, cout: 128, h: 2, w: 3, k: 3, stride: 1, pad: 1 },
+        Case { batch: 1, cin: 512, cout: 64, h: 18, w: 18, k: 3, stride: 1, pad: 1 },
     ];
     check_conv_cases(&cases, |t| t.clone(), TOL, false);
 }

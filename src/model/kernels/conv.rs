@@ -1,6 +1,8 @@
-//! NHWC f32 convolution as GEMM (the `gemm` crate, AVX-512 kernels picked at run time), with
-//! the epilogue fused per tile and the work split into tiles over output pixels so both
-//! threads stay busy.
+//! The conv weights (`ConvWeights`, shared by every kernel) and NHWC f32 convolution as GEMM
+//! (the `gemm` crate, AVX-512 kernels picked at run time), with the epilogue fused per tile and
+//! the work split into tiles over output pixels so both threads stay busy. Where the CPU has
+//! AVX-512, `forward` runs our own kernel instead (`conv_direct`, 7–10 % faster on the trunk,
+//! log entry 54); this GEMM path is the fallback (`forward_gemm`).
 //!
 //! Two ways to feed the GEMM:
 //! - **3×3, stride 1, padding 1 (most of the FLOPs): no im2col at all.** On the padded NHWC
@@ -31,6 +33,9 @@ pub struct ConvWeights {
     pub(super) bias: Option<Vec<f32>>,
     /// The same weights as AMX bf16 tiles, once `enable_bf16` ran (see `conv_bf16`).
     pub(super) bf16: Option<super::conv_bf16::Bf16Tiles>,
+    /// The same weights as the direct f32 kernel's panels, where it runs this conv (see
+    /// `conv_direct`); `None`: the GEMM path below.
+    pub(super) direct: Option<super::conv_direct::F32Panels>,
     pub cin: usize,
     pub cout: usize,
     pub k: usize,
@@ -122,7 +127,9 @@ impl ConvWeights {
             }
             None => None,
         };
-        Ok(Self { w, bias, bf16: None, cin, cout, k, stride, padding })
+        let mut conv = Self { w, bias, bf16: None, direct: None, cin, cout, k, stride, padding };
+        conv.direct = conv.pack_direct();
+        Ok(conv)
     }
 
     /// Output size for an `h × w` input.
@@ -146,6 +153,30 @@ impl ConvWeights {
     /// Only the output's border is zeroed first: both paths write every interior value (a
     /// zero-fill pass over a multi-MB map that does not fit in cache is as slow as a copy).
     pub fn forward(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
+        match &self.direct {
+            Some(panels) => {
+                let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
+                let residual = ep.residual.map(|r| r.f32("fast conv")).transpose()?;
+                Ok(self.forward_direct(panels, x, residual, ep.relu, (oh, ow), out_pad))
+            }
+            None => self.forward_gemm(x, ep, out_pad),
+        }
+    }
+
+    /// Whether `forward` runs the direct AVX-512 kernel (`conv_direct`) rather than the GEMM.
+    pub fn is_direct(&self) -> bool {
+        self.direct.is_some()
+    }
+
+    /// Back to the GEMM path for `forward` (frees the direct kernel's panels): for comparing
+    /// the two, and for testing the fallback on a CPU that has AVX-512.
+    pub fn disable_direct(&mut self) {
+        self.direct = None;
+    }
+
+    /// [`forward`](Self::forward) through the `gemm` crate: where the direct kernel cannot run
+    /// (no AVX-512, output channels not a multiple of 16).
+    pub fn forward_gemm(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
         let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
         let residual = ep.residual.map(|r| r.f32("fast conv")).transpose()?;
         let geometry = (x.batch, oh, ow, self.cout, out_pad);

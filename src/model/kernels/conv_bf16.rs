@@ -511,7 +511,7 @@ pub(super) fn strip_tasks(batch: usize, rows: usize, min_rows: usize) -> Vec<(us
 /// its share of the weights, once, instead of every task streaming all of them for its rows.
 /// Measured alone, one process, alternating (log entry 48): 512→512 at 20×16 −10 to −14 %,
 /// 256→512 stride 2 −11 to −18 %; at 1.6× (256 channels at 640×512) nothing, so 2×.
-fn channel_split(n_tiles: usize, weight_bytes: usize, input_bytes: usize, tasks: usize) -> Option<Vec<std::ops::Range<usize>>> {
+pub(super) fn channel_split(n_tiles: usize, weight_bytes: usize, input_bytes: usize, tasks: usize) -> Option<Vec<std::ops::Range<usize>>> {
     if n_tiles < 4 || weight_bytes < 2 * input_bytes {
         return None;
     }
@@ -524,7 +524,7 @@ fn channel_split(n_tiles: usize, weight_bytes: usize, input_bytes: usize, tasks:
 /// (bf16 elements, kernel row 0) and its first output value.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct Segment {
-    a: usize,
+    pub(super) a: usize,
     pub(super) o: usize,
     /// Moved back to end at its run's end, so it recomputes some pixels of the segment before
     /// it: the two must be written by the same task.
@@ -546,15 +546,21 @@ pub(super) struct Segment {
 pub(super) struct SegmentPlan {
     pub(super) segments: Vec<Segment>,
     pub(super) rows: usize,
-    flat: bool,
+    pub(super) flat: bool,
 }
 
 impl SegmentPlan {
-    pub(super) fn new(conv: &ConvWeights, x: &Bf16Map, (oh, ow, op): (usize, usize, usize)) -> Self {
+    pub(super) fn new(conv: &ConvWeights, x: &Bf16Map, out: (usize, usize, usize)) -> Self {
+        Self::with_rows(conv, (x.batch, x.hp(), x.wp(), x.pad), out, M_TILE)
+    }
+
+    /// The plan for an input map of `(batch, padded height, padded width, border)` (f32 or
+    /// bf16: the offsets are in values of either) with segments of at most `max_rows` pixels.
+    pub(super) fn with_rows(conv: &ConvWeights, (batch, hp, wp, pad): (usize, usize, usize, usize), (oh, ow, op): (usize, usize, usize), max_rows: usize) -> Self {
         let (cin, cout, s) = (conv.cin, conv.cout, conv.stride);
-        let off = x.pad - conv.padding;
+        let off = pad - conv.padding;
         let (ohp, owp) = (oh + 2 * op, ow + 2 * op);
-        let (in_image, out_image) = (x.hp() * x.wp() * cin, ohp * owp * cout);
+        let (in_image, out_image) = (hp * wp * cin, ohp * owp * cout);
         let mut segments = Vec::new();
         // Segments of `rows` pixels over `len` consecutive positions from `first`, the last one
         // moved back; `at(q)` gives (A offset, output offset) of position q.
@@ -566,23 +572,23 @@ impl SegmentPlan {
                 segments.push(Segment { a, o, tied: i > 0 && q < first + i * rows });
             }
         };
-        let flat = s == 1 && x.pad == op && x.wp() == owp;
+        let flat = s == 1 && pad == op && wp == owp;
         if flat {
             // Flat padded positions of image b: output q ↔ input window start q − δ.
             let delta = (op - off) * (owp + 1);
             let first = op * owp + op;
             let len = (op + oh - 1) * owp + op + ow - first;
-            let rows = len.min(M_TILE);
-            for b in 0..x.batch {
+            let rows = len.min(max_rows);
+            for b in 0..batch {
                 cut(first, len, rows, &|q| (b * in_image + (q - delta) * cin, b * out_image + q * cout));
             }
             Self { segments, rows, flat }
         } else {
-            let rows = ow.min(M_TILE);
-            for b in 0..x.batch {
+            let rows = ow.min(max_rows);
+            for b in 0..batch {
                 for oy in 0..oh {
                     cut(0, ow, rows, &|ox| {
-                        let a = b * in_image + ((oy * s + off) * x.wp() + ox * s + off) * cin;
+                        let a = b * in_image + ((oy * s + off) * wp + ox * s + off) * cin;
                         (a, b * out_image + ((oy + op) * owp + ox + op) * cout)
                     });
                 }
@@ -593,7 +599,7 @@ impl SegmentPlan {
 
     /// About `n` tasks of consecutive segments (an even number each, so pairs stay within a
     /// task), never separating a tied segment from the one before it.
-    fn tasks(&self, n: usize) -> Vec<&[Segment]> {
+    pub(super) fn tasks(&self, n: usize) -> Vec<&[Segment]> {
         let per = self.segments.len().div_ceil(n.max(1)).next_multiple_of(2).max(2);
         let mut out = Vec::with_capacity(n + 1);
         let mut rest = &self.segments[..];

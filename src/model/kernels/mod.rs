@@ -1,4 +1,5 @@
-//! Inference-only CPU kernels for the extractor (issue #8): NHWC f32 convolution as GEMM with
+//! Inference-only CPU kernels for the extractor (issue #8): NHWC f32 convolution — our own
+//! AVX-512 kernel (`conv_direct`), else as GEMM (`conv`) — and bf16 on AMX (`conv_bf16`), with
 //! the bias (folded BN), residual add and ReLU fused per tile, the CBS depthwise kernel (fused
 //! with its bf16 conv in row bands, `conv_smoothed`), and the two poolings (the ImageNet stem's
 //! max-pool fused with its bf16 conv in row bands, `conv_pooled`). Activations stay in one
@@ -10,6 +11,7 @@ pub mod amx;
 pub(crate) mod buffers;
 pub mod conv;
 pub mod conv_bf16;
+pub mod conv_direct;
 pub mod conv_pooled;
 pub mod conv_smoothed;
 pub mod depthwise;

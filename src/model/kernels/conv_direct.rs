@@ -1,0 +1,297 @@
+//! f32 convolution on AVX-512 with our own register-blocked kernel instead of a GEMM library:
+//! the default f32 path wherever the CPU has AVX-512 and the output channels are a multiple
+//! of 16 (every conv of both trunks); the GEMM path of `conv` stays as the fallback.
+//!
+//! Why not `gemm`: called per tile on views of the NHWC map, it re-packs its operands on every
+//! call (for a 512-channel 3×3 conv, 9.4 MB of weights per tile), writes its product to memory
+//! and the epilogue reads it back; ONNX Runtime's direct NCHWc convolution was ≈ 25 % faster
+//! per conv (docs/PERFORMANCE.md, log entry 54). Here the weights are packed once, at load,
+//! into one panel per 16 output channels (`[k·k·Cin][16]`, 64-byte rows), and the output is
+//! written once, from registers, with the bias, residual and ReLU applied there.
+//!
+//! The same implicit GEMM as the bf16 AMX conv, on the same `SegmentPlan`: for an output pixel
+//! and kernel row `dy`, the taps are `k·Cin` consecutive values of the padded NHWC input (any
+//! stride), and the next pixel's run starts `stride·Cin` values later. A work unit is one
+//! segment of up to 12 pixels × two 16-channel tiles: 24 accumulators and two weight vectors
+//! in the 32 vector registers; each K step loads two weight vectors and broadcasts one input
+//! value per pixel for 24 FMAs, four K steps per loop iteration (log entry 54: one step per
+//! iteration left the pixels' address arithmetic on the FMA ports, 69 % of the FMA loop's rate
+//! per thread; four, 77–80 %). Tasks split pixels, or output channels where the weights outweigh the input
+//! map (`channel_split`, as the bf16 conv); within a task the units run pixels outer when the
+//! task's panels fit in L2, channels outer otherwise.
+
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+use super::conv::{ConvWeights, SendPtr};
+use super::conv_bf16::{channel_split, Segment, SegmentPlan};
+use super::nhwc::PaddedNhwc;
+
+/// Output pixels per work unit (see the module doc for the register budget).
+pub(super) const UNIT_PIXELS: usize = 12;
+/// K steps per iteration of the inner loop.
+const UNROLL: usize = 4;
+/// Output channels per panel and per accumulator vector.
+const N_TILE: usize = 16;
+/// Panels up to this size per task run pixels outer (half of a Sapphire Rapids core's L2).
+const PANELS_RESIDENT_BYTES: usize = 1 << 20;
+
+/// The weights as one panel per 16 output channels: `[k·k·Cin][16]`, each row one 64-byte line.
+#[derive(Clone, Debug)]
+pub struct F32Panels {
+    buf: Vec<f32>,
+    /// Values skipped at the front of `buf` to reach a 64-byte boundary.
+    start: usize,
+    /// Rows per panel: k·k·Cin.
+    k_len: usize,
+}
+
+impl F32Panels {
+    /// From the `[k·k·Cin, Cout]` row-major weights of `ConvWeights`.
+    fn pack(w: &[f32], k_len: usize, cout: usize) -> Self {
+        let n_tiles = cout / N_TILE;
+        let len = n_tiles * k_len * N_TILE;
+        let mut buf = vec![0f32; len + N_TILE];
+        let start = buf.as_ptr().align_offset(64);
+        for nt in 0..n_tiles {
+            let panel = &mut buf[start + nt * k_len * N_TILE..][..k_len * N_TILE];
+            for (q, row) in panel.chunks_exact_mut(N_TILE).enumerate() {
+                row.copy_from_slice(&w[q * cout + nt * N_TILE..][..N_TILE]);
+            }
+        }
+        Self { buf, start, k_len }
+    }
+
+    fn panel(&self, nt: usize) -> *const f32 {
+        self.buf[self.start + nt * self.k_len * N_TILE..].as_ptr()
+    }
+
+    fn bytes(&self) -> usize {
+        (self.buf.len() - N_TILE) * 4
+    }
+}
+
+/// Whether this CPU runs the direct kernel (AVX-512 Foundation).
+pub fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+impl ConvWeights {
+    /// The panels for this conv, where the direct kernel can run it (AVX-512, output channels
+    /// a multiple of 16); `None` leaves the conv on the GEMM path.
+    pub(super) fn pack_direct(&self) -> Option<F32Panels> {
+        (available() && self.cout % N_TILE == 0).then(|| F32Panels::pack(&self.w, self.k * self.k * self.cin, self.cout))
+    }
+
+    /// `act(conv(x) + bias + residual)` on the direct kernel into a new map with `out_pad`
+    /// zero border pixels (`(oh, ow)` interior, checked by the caller).
+    pub(super) fn forward_direct(&self, panels: &F32Panels, x: &PaddedNhwc, residual: Option<&PaddedNhwc>, relu: bool, (oh, ow): (usize, usize), out_pad: usize) -> PaddedNhwc {
+        let cout = self.cout;
+        let mut out = PaddedNhwc::unfilled(x.batch, oh, ow, cout, out_pad);
+        let dst = SendPtr(out.ptr());
+        let plan = SegmentPlan::with_rows(self, (x.batch, x.hp(), x.wp(), x.pad), (oh, ow, out_pad), UNIT_PIXELS);
+        let threads = rayon::current_num_threads().max(1);
+        let n_tiles = cout / N_TILE;
+        let job = Job { conv: self, panels, x, residual, relu, rows: plan.rows, dst };
+        if let Some(ranges) = channel_split(n_tiles, panels.bytes(), x.data.len() * 4, 4 * threads) {
+            // SAFETY: the tasks write disjoint output channels of every pixel (`channel_split`);
+            // otherwise as below.
+            ranges.into_par_iter().for_each(|nts| unsafe { job.run(&plan.segments, nts) });
+        } else {
+            // SAFETY: the plan's tasks write disjoint pixels (`SegmentPlan::tasks`) of the map
+            // `dst` points at; the plan was made for this conv, `x` and this output.
+            plan.tasks(4 * threads).into_par_iter().for_each(|segs| unsafe { job.run(segs, 0..n_tiles) });
+        }
+        // SAFETY: the segments cover every interior output pixel (`SegmentPlan::with_rows`) and
+        // the units every 16-channel tile of each.
+        let mut out = unsafe { PaddedNhwc::assume_filled(out, x.batch, oh, ow, cout, out_pad) };
+        if plan.flat {
+            // The flat plan wrote junk on the side borders between rows: the next conv reads
+            // them as padding.
+            out.zero_border();
+        }
+        out
+    }
+}
+
+/// One direct conv's operands, shared by its tasks.
+struct Job<'a> {
+    conv: &'a ConvWeights,
+    panels: &'a F32Panels,
+    x: &'a PaddedNhwc,
+    residual: Option<&'a PaddedNhwc>,
+    relu: bool,
+    /// Pixels per segment of the plan.
+    rows: usize,
+    dst: SendPtr,
+}
+
+// SAFETY: `dst` is only written through disjoint pixels/channels by the tasks (see `run`).
+unsafe impl Sync for Job<'_> {}
+
+impl Job<'_> {
+    /// The segments `segs` for the 16-channel tiles `nts` (pairs from its start).
+    ///
+    /// # Safety
+    /// `available()`; the segments come from the plan made for this conv, input and output;
+    /// no other thread writes these pixels' channels of `nts` now.
+    unsafe fn run(&self, segs: &[Segment], nts: std::ops::Range<usize>) {
+        macro_rules! by_rows {
+            ($($r:literal)*) => {
+                match self.rows {
+                    // SAFETY: this function's contract.
+                    $($r => unsafe { self.run_units::<$r>(segs, nts) },)*
+                    r => unreachable!("segments of {r} pixels (at most {UNIT_PIXELS})"),
+                }
+            };
+        }
+        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12);
+    }
+
+    /// `run` for segments of `R` pixels.
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+    unsafe fn run_units<const R: usize>(&self, segs: &[Segment], nts: std::ops::Range<usize>) {
+        let conv = self.conv;
+        let (cout, k) = (conv.cout, conv.k);
+        let units = Units {
+            a_stride: conv.stride * conv.cin,
+            dy_step: self.x.wp() * conv.cin,
+            k,
+            run: k * conv.cin,
+            cout,
+            relu: self.relu,
+        };
+        let xin = self.x.data.as_ptr();
+        let res = self.residual.map(|r| r.data.as_ptr());
+        let pixels_outer = nts.len() * self.panels.k_len * N_TILE * 4 <= PANELS_RESIDENT_BYTES;
+        let one = |nt: usize, seg: &Segment| {
+            let o = seg.o + nt * N_TILE;
+            let b0 = self.panels.panel(nt);
+            let bias = conv.bias.as_deref().map(|b| b[nt * N_TILE..].as_ptr());
+            // SAFETY: the segment's A runs lie inside `x` (the plan's windows: `R` pixels
+            // `stride·Cin` apart, `k` rows of `k·Cin` values); panels `nt`, `nt + 1` exist when
+            // used; output and residual values `o + p·cout + 0..16·NV` are this task's pixels
+            // and channels, inside maps of the output's geometry.
+            unsafe {
+                let a = xin.add(seg.a);
+                let out = self.dst.at(o);
+                let r = res.map(|r| r.add(o));
+                if nt + 1 < nts.end {
+                    units.unit::<R, 2>(a, [b0, self.panels.panel(nt + 1)], bias, r, out);
+                } else {
+                    units.unit::<R, 1>(a, [b0], bias, r, out);
+                }
+            }
+        };
+        if pixels_outer {
+            for seg in segs {
+                for nt in nts.clone().step_by(2) {
+                    one(nt, seg);
+                }
+            }
+        } else {
+            for nt in nts.clone().step_by(2) {
+                for seg in segs {
+                    one(nt, seg);
+                }
+            }
+        }
+    }
+}
+
+/// The geometry every unit of one conv shares.
+#[derive(Clone, Copy)]
+struct Units {
+    /// Values between the runs of neighbouring output pixels: stride·Cin.
+    a_stride: usize,
+    /// Values between kernel rows: the input's padded width · Cin.
+    dy_step: usize,
+    k: usize,
+    /// Values per kernel row: k·Cin.
+    run: usize,
+    cout: usize,
+    relu: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Units {
+    /// `R` pixels × `NV` 16-channel tiles: accumulate in registers over every tap, then
+    /// `act(acc + bias + residual)` (the order of `epilogue::apply_in_place`) straight to `out`.
+    ///
+    /// # Safety
+    /// AVX-512F; `a` is pixel 0's first run (`Job::run_units`); `b[v]` a panel of this conv;
+    /// `bias[v]`, `res + p·cout + v·16` and `out + p·cout + v·16` readable / writable for 16
+    /// values each.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn unit<const R: usize, const NV: usize>(self, a: *const f32, b: [*const f32; NV], bias: Option<*const f32>, res: Option<*const f32>, out: *mut f32) {
+        use std::arch::x86_64::*;
+        let mut acc = [[_mm512_setzero_ps(); NV]; R];
+        for dy in 0..self.k {
+            // SAFETY: the caller's bounds, row by row.
+            unsafe {
+                let ar = a.add(dy * self.dy_step);
+                let rows: [*const f32; NV] = std::array::from_fn(|v| b[v].add(dy * self.run * N_TILE));
+                // One K step: two weight vectors, one broadcast per pixel.
+                let step = |acc: &mut [[__m512; NV]; R], q: usize| {
+                    let mut w = [_mm512_setzero_ps(); NV];
+                    for v in 0..NV {
+                        w[v] = _mm512_load_ps(rows[v].add(q * N_TILE));
+                    }
+                    for (p, acc_p) in acc.iter_mut().enumerate() {
+                        let xv = _mm512_set1_ps(*ar.add(p * self.a_stride + q));
+                        for v in 0..NV {
+                            acc_p[v] = _mm512_fmadd_ps(xv, w[v], acc_p[v]);
+                        }
+                    }
+                };
+                // Four steps per iteration: their addresses differ by constants, so the
+                // pixels' address arithmetic is paid once per four steps (eight: slower).
+                let whole = self.run / UNROLL * UNROLL;
+                for q in (0..whole).step_by(UNROLL) {
+                    for u in 0..UNROLL {
+                        step(&mut acc, q + u);
+                    }
+                }
+                for q in whole..self.run {
+                    step(&mut acc, q);
+                }
+            }
+        }
+        let zero = _mm512_setzero_ps();
+        for (p, acc_p) in acc.iter().enumerate() {
+            for v in 0..NV {
+                let at = p * self.cout + v * N_TILE;
+                // SAFETY: the caller's bounds.
+                unsafe {
+                    let mut y = acc_p[v];
+                    if let Some(bias) = bias {
+                        y = _mm512_add_ps(y, _mm512_loadu_ps(bias.add(v * N_TILE)));
+                    }
+                    if let Some(r) = res {
+                        y = _mm512_add_ps(y, _mm512_loadu_ps(r.add(at)));
+                    }
+                    if self.relu {
+                        y = _mm512_max_ps(y, zero);
+                    }
+                    _mm512_storeu_ps(out.add(at).cast::<MaybeUninit<f32>>().cast(), y);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+impl Units {
+    unsafe fn unit<const R: usize, const NV: usize>(self, _: *const f32, _: [*const f32; NV], _: Option<*const f32>, _: Option<*const f32>, _: *mut f32) {
+        unreachable!("the direct conv runs only where `available()`")
+    }
+}
