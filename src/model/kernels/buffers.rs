@@ -123,6 +123,34 @@ impl<T> BufferPool<T> {
     }
 }
 
+/// A per-thread f32 scratch of `len` values, kept for the thread's next call: the banded
+/// kernels (`conv_smoothed`, `conv_pooled`) hold a band's conv rows in it. A fresh
+/// `vec![0.0; len]` per task cost a 640 KB zero-fill (or fresh pages) each time, ≈ 0.1 ms of
+/// every banded unit on the paper crop variant (docs/PERFORMANCE.md, log entry 55). Its values
+/// are whatever the thread's last call left, so callers must write every value before reading
+/// it; debug builds fill it with NaN on every call so a value read before it is written shows
+/// in the tests' bit-for-bit comparisons.
+pub(crate) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    thread_local! {
+        static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, 0.0);
+            }
+            let scratch = &mut buf[..len];
+            if cfg!(debug_assertions) {
+                scratch.fill(f32::NAN);
+            }
+            f(scratch)
+        }
+        // Used again on this thread before the first use returned (a nested parallel call
+        // ran another task here): a buffer of its own.
+        Err(_) => f(&mut vec![if cfg!(debug_assertions) { f32::NAN } else { 0.0 }; len]),
+    })
+}
+
 /// The f32 maps (`PaddedNhwc`).
 pub(crate) static F32_MAPS: BufferPool<f32> = BufferPool::new(MAX_POOLED);
 /// The bf16 maps (`Bf16Map`).

@@ -17,6 +17,7 @@ use rayon::prelude::*;
 
 use std::mem::MaybeUninit;
 
+use super::buffers::with_scratch;
 use super::conv::{ConvWeights, SendPtr};
 use super::conv_bf16::{round_to_bf16_into, strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs, SegmentPlan};
 use super::epilogue::Epilogue;
@@ -61,46 +62,47 @@ pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_p
     let (php, pwp) = (ph + 2 * out_pad, pw + 2 * out_pad);
 
     strip_tasks(batch, ph, MIN_STRIP_ROWS).into_par_iter().for_each(|(b, s0, s1)| {
-        let mut scratch = vec![0f32; scratch_rows * row_len];
-        // A pool row in f32 on its way to the bf16 map, where the f32 map is not kept.
-        let mut pooled = if dst.is_none() { vec![MaybeUninit::<f32>::uninit(); pw * cout] } else { Vec::new() };
-        let mut y0 = s0;
-        while y0 < s1 {
-            let y1 = (y0 + band).min(s1);
-            // The window: padded stem rows 2·y0 ..= 2·y1 (image rows 2·y0 − 1 ..= 2·y1 − 1), at
-            // scratch rows margin .. margin + 2·(y1 − y0) + 1. Row 2·y0 rolled over from the band
-            // before, except in a strip's first band.
-            let top = (2 * y0) as isize - margin as isize;
-            let first = if y0 == s0 { (2 * y0).saturating_sub(1) } else { 2 * y0 };
-            let last = (2 * y1).min(oh);
-            // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
-            unsafe { conv.run_rows_into(tiles, xb, ep, &plan, b, first..last, (oh, ow), top, &mut scratch) };
-            // The pool reads the border as zero padding: the side columns and the rows above
-            // and below the image.
-            zero_window_padding(&mut scratch, (oh, ow, cout), margin, 2 * y0, 2 * (y1 - y0) + 1);
-            for y in y0..y1 {
-                let src = [0, 1, 2].map(|dy| (margin + 2 * (y - y0) + dy) * row_len);
-                let o = ((b * php + y + out_pad) * pwp + out_pad) * cout;
-                // SAFETY: output row (b, y) is this task's alone (strips do not overlap) and its
-                // interior lies inside both maps (same layout); `max_row` writes all of it.
-                let row = match dst {
-                    Some(d) => unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<f32>>(), pw * cout) },
-                    None => &mut pooled[..],
-                };
-                max_row(row, &scratch, src, cout);
-                if let Some(d16) = dst16 {
-                    // SAFETY: `max_row` wrote every value of `row`; the bf16 row as above.
-                    unsafe {
-                        let row16 = std::slice::from_raw_parts_mut(d16.at(o).cast::<MaybeUninit<u16>>(), pw * cout);
-                        round_to_bf16_into(row16, std::slice::from_raw_parts(row.as_ptr().cast::<f32>(), pw * cout));
+        with_scratch(scratch_rows * row_len, |scratch| {
+            // A pool row in f32 on its way to the bf16 map, where the f32 map is not kept.
+            let mut pooled = if dst.is_none() { vec![MaybeUninit::<f32>::uninit(); pw * cout] } else { Vec::new() };
+            let mut y0 = s0;
+            while y0 < s1 {
+                let y1 = (y0 + band).min(s1);
+                // The window: padded stem rows 2·y0 ..= 2·y1 (image rows 2·y0 − 1 ..= 2·y1 − 1), at
+                // scratch rows margin .. margin + 2·(y1 − y0) + 1. Row 2·y0 rolled over from the band
+                // before, except in a strip's first band.
+                let top = (2 * y0) as isize - margin as isize;
+                let first = if y0 == s0 { (2 * y0).saturating_sub(1) } else { 2 * y0 };
+                let last = (2 * y1).min(oh);
+                // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
+                unsafe { conv.run_rows_into(tiles, xb, ep, &plan, b, first..last, (oh, ow), top, scratch) };
+                // The pool reads the border as zero padding: the side columns and the rows above
+                // and below the image.
+                zero_window_padding(scratch, (oh, ow, cout), margin, 2 * y0, 2 * (y1 - y0) + 1);
+                for y in y0..y1 {
+                    let src = [0, 1, 2].map(|dy| (margin + 2 * (y - y0) + dy) * row_len);
+                    let o = ((b * php + y + out_pad) * pwp + out_pad) * cout;
+                    // SAFETY: output row (b, y) is this task's alone (strips do not overlap) and its
+                    // interior lies inside both maps (same layout); `max_row` writes all of it.
+                    let row = match dst {
+                        Some(d) => unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<f32>>(), pw * cout) },
+                        None => &mut pooled[..],
+                    };
+                    max_row(row, &scratch, src, cout);
+                    if let Some(d16) = dst16 {
+                        // SAFETY: `max_row` wrote every value of `row`; the bf16 row as above.
+                        unsafe {
+                            let row16 = std::slice::from_raw_parts_mut(d16.at(o).cast::<MaybeUninit<u16>>(), pw * cout);
+                            round_to_bf16_into(row16, std::slice::from_raw_parts(row.as_ptr().cast::<f32>(), pw * cout));
+                        }
                     }
                 }
+                // Roll the window's last row (padded 2·y1) to the top for the next band.
+                let from = (margin + 2 * (y1 - y0)) * row_len;
+                scratch.copy_within(from..from + row_len, margin * row_len);
+                y0 = y1;
             }
-            // Roll the window's last row (padded 2·y1) to the top for the next band.
-            let from = (margin + 2 * (y1 - y0)) * row_len;
-            scratch.copy_within(from..from + row_len, margin * row_len);
-            y0 = y1;
-        }
+        });
     });
     // SAFETY: every output row of every image was written above (the strips cover 0..ph).
     let out = out.map(|u| unsafe { PaddedNhwc::assume_filled(u, batch, ph, pw, cout, out_pad) });

@@ -16,6 +16,7 @@
 use candle_core::{bail, Result};
 use rayon::prelude::*;
 
+use super::buffers::with_scratch;
 use super::conv::{ConvWeights, SendPtr};
 use super::conv_bf16::{strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs, SegmentPlan};
 use super::depthwise::DepthwiseWeights;
@@ -62,33 +63,34 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
     let (ohp, owp) = (oh + 2 * out_pad, ow + 2 * out_pad);
 
     strip_tasks(batch, oh, MIN_STRIP_ROWS).into_par_iter().for_each(|(b, s0, s1)| {
-        let mut scratch = vec![0f32; scratch_rows * row_len];
-        let mut y0 = s0;
-        while y0 < s1 {
-            let y1 = (y0 + band).min(s1);
-            // The window: padded conv rows y0 ..= y1 + 1 (image rows y0 - 1 ..= y1), at scratch
-            // rows margin .. margin + (y1 - y0) + 2. Rows y0, y0 + 1 rolled over from the band
-            // before, except in a strip's first band.
-            let top = y0 as isize - margin as isize;
-            let first = if y0 == s0 { y0.saturating_sub(1) } else { y0 + 1 };
-            let last = (y1 + 1).min(oh);
-            // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
-            unsafe { conv.run_rows_into(tiles, xb, Epilogue::default(), &plan, b, first..last, (oh, ow), top, &mut scratch) };
-            // The depthwise reads the border as zero padding: the side columns (the flat plan
-            // writes junk there) and the rows above and below the image.
-            zero_window_padding(&mut scratch, (oh, ow, cout), margin, y0, y1 - y0 + 2);
-            for y in y0..y1 {
-                let src = [0, 1, 2].map(|dy| (margin + y - y0 + dy) * row_len);
-                let o = ((b * ohp + y + out_pad) * owp + out_pad) * cout;
-                // SAFETY: output row (b, y) is this task's alone (strips do not overlap) and
-                // inside both maps.
-                unsafe { dw.write_row(&scratch, src, ep, ow, o, dst, dst16) };
+        with_scratch(scratch_rows * row_len, |scratch| {
+            let mut y0 = s0;
+            while y0 < s1 {
+                let y1 = (y0 + band).min(s1);
+                // The window: padded conv rows y0 ..= y1 + 1 (image rows y0 - 1 ..= y1), at scratch
+                // rows margin .. margin + (y1 - y0) + 2. Rows y0, y0 + 1 rolled over from the band
+                // before, except in a strip's first band.
+                let top = y0 as isize - margin as isize;
+                let first = if y0 == s0 { y0.saturating_sub(1) } else { y0 + 1 };
+                let last = (y1 + 1).min(oh);
+                // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
+                unsafe { conv.run_rows_into(tiles, xb, Epilogue::default(), &plan, b, first..last, (oh, ow), top, scratch) };
+                // The depthwise reads the border as zero padding: the side columns (the flat plan
+                // writes junk there) and the rows above and below the image.
+                zero_window_padding(scratch, (oh, ow, cout), margin, y0, y1 - y0 + 2);
+                for y in y0..y1 {
+                    let src = [0, 1, 2].map(|dy| (margin + y - y0 + dy) * row_len);
+                    let o = ((b * ohp + y + out_pad) * owp + out_pad) * cout;
+                    // SAFETY: output row (b, y) is this task's alone (strips do not overlap) and
+                    // inside both maps.
+                    unsafe { dw.write_row(scratch, src, ep, ow, o, dst, dst16) };
+                }
+                // Roll the window's last two rows (padded y1, y1 + 1) to the top for the next band.
+                let from = (margin + y1 - y0) * row_len;
+                scratch.copy_within(from..from + 2 * row_len, margin * row_len);
+                y0 = y1;
             }
-            // Roll the window's last two rows (padded y1, y1 + 1) to the top for the next band.
-            let from = (margin + y1 - y0) * row_len;
-            scratch.copy_within(from..from + 2 * row_len, margin * row_len);
-            y0 = y1;
-        }
+        });
     });
     // SAFETY: every output row of every image was written above (the strips cover 0..oh).
     let out = out.map(|u| unsafe { PaddedNhwc::assume_filled(u, batch, oh, ow, cout, out_pad) });
