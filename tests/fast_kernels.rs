@@ -416,6 +416,34 @@ fn bf16_input_and_conv(c: &Case, input_pad: usize, bias: bool) -> (Bf16Map, Conv
 /// replaces (the bf16 conv's f32 map, then the depthwise): the same values, bit for bit, in
 /// every map asked for. Shapes: several strips and bands per image (200 wide: bands of 8 rows),
 /// maps narrower than a tile (more rows of slack), both segment plans, the 3-channel stem.
+/// A bf16 conv with nothing to add or clamp and an f32 output stores its accumulator tiles
+/// straight into the map (no epilogue pass): the values of the epilogue path (the same conv
+/// with a zero bias), on flat and row plans, an odd number of 16-channel tiles, and batches.
+#[test]
+fn bf16_conv_without_epilogue_stores_what_the_epilogue_would() {
+    if !amx_or_refusal() {
+        return;
+    }
+    let cases = [
+        Case { batch: 2, cin: 16, cout: 64, h: 19, w: 23, k: 3, stride: 1, pad: 1 },
+        Case { batch: 1, cin: 32, cout: 48, h: 9, w: 40, k: 3, stride: 1, pad: 1 },
+        Case { batch: 2, cin: 32, cout: 32, h: 17, w: 13, k: 3, stride: 2, pad: 1 },
+        Case { batch: 1, cin: 3, cout: 16, h: 21, w: 30, k: 3, stride: 1, pad: 1 },
+    ];
+    for c in cases {
+        let x = Bf16Map::from_f32(&PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), 1).unwrap());
+        let wt = rand(&[c.cout, c.cin, c.k, c.k]);
+        let mut plain = ConvWeights::from_oihw(&wt, None, c.stride, c.pad).unwrap();
+        let mut zero_bias = ConvWeights::from_oihw(&wt, Some(&Tensor::zeros(c.cout, candle_core::DType::F32, &cpu()).unwrap()), c.stride, c.pad).unwrap();
+        plain.enable_bf16().unwrap();
+        zero_bias.enable_bf16().unwrap();
+        let got = plain.forward_bf16(&x, Epilogue::default(), 1).unwrap();
+        let want = zero_bias.forward_bf16(&x, Epilogue::default(), 1).unwrap();
+        assert!(got.data == want.data, "{c:?}: the stored tiles differ from the epilogue's values");
+        assert_eq!(border_max(&got), 0.0, "{c:?}: non-zero border");
+    }
+}
+
 #[test]
 fn smoothed_bf16_unit_equals_conv_then_depthwise() {
     if !amx_or_refusal() {

@@ -155,6 +155,18 @@ mod ops {
         );
     }
 
+    /// Accumulator tile `t` (0–3) straight to `dst`, its rows `stride` bytes apart: where a
+    /// conv's output needs no epilogue (an f32 map with no bias, residual or ReLU).
+    #[inline(always)]
+    pub unsafe fn store_accumulator(t: usize, dst: *mut f32, stride: usize) {
+        match t {
+            0 => asm!("tilestored [{d} + {s}*1], tmm0", d = in(reg) dst, s = in(reg) stride, options(nostack, preserves_flags)),
+            1 => asm!("tilestored [{d} + {s}*1], tmm1", d = in(reg) dst, s = in(reg) stride, options(nostack, preserves_flags)),
+            2 => asm!("tilestored [{d} + {s}*1], tmm2", d = in(reg) dst, s = in(reg) stride, options(nostack, preserves_flags)),
+            _ => asm!("tilestored [{d} + {s}*1], tmm3", d = in(reg) dst, s = in(reg) stride, options(nostack, preserves_flags)),
+        }
+    }
+
     /// One K step: load A0 (and A1 if `two_m`) with row stride `a_stride` bytes, B0 (and B1
     /// if `two_n`, 64-byte rows), and accumulate the products.
     #[inline(always)]
@@ -215,10 +227,11 @@ mod ops {
     pub unsafe fn release() {}
     pub unsafe fn zero_accumulators() {}
     pub unsafe fn store_accumulators(_: *mut f32) {}
+    pub unsafe fn store_accumulator(_: usize, _: *mut f32, _: usize) {}
     pub unsafe fn step(_: *const u16, _: *const u16, _: usize, _: *const u16, _: *const u16, _: bool, _: bool) {}
 }
 
-pub use ops::{load_config, release, step, store_accumulators, zero_accumulators};
+pub use ops::{load_config, release, step, store_accumulator, store_accumulators, zero_accumulators};
 
 /// Scalar f32 → bf16 with round-to-nearest-even (what `VCVTNEPS2BF16` does for finite
 /// values); written so the loops that call it vectorise.

@@ -22,7 +22,9 @@
 //! unit's K loop is issued, so the vector units work while the tile unit multiplies, instead
 //! of the tile unit idling through every epilogue (docs/PERFORMANCE.md, log entry 45; it
 //! replaces entry 26's prefetching of the next epilogue's lines, which cost more than it saved
-//! once the epilogue overlapped).
+//! once the epilogue overlapped). A conv with no epilogue at all — f32 output, no bias, residual
+//! or ReLU: the paper crop variant's conv before its CBS depthwise — stores its tiles straight
+//! into the output (log entry 56: −10 to −14 % on that variant's bf16 trunk).
 
 use std::mem::MaybeUninit;
 
@@ -420,6 +422,10 @@ impl ConvWeights {
         } else {
             nts.clone().step_by(2).flat_map(|nt| segs.chunks(2).map(move |p| (nt, p))).collect()
         };
+        // An f32 output with nothing to add or clamp (the CBS conv before its depthwise): the
+        // tiles are stored straight into the map, with no epilogue pass (log entry 56).
+        let plain = bias.is_none() && ep.residual.is_none() && !ep.relu && dst16.is_none();
+        let plain_dst = dst.filter(|_| plain);
         // Two sets of accumulators: one unit's, stored for its deferred epilogue, and the next's.
         let mut acc = [AccTiles([0f32; 4 * M_TILE * N_TILE]), AccTiles([0f32; 4 * M_TILE * N_TILE])];
         // The epilogue of one unit: its accumulators (in `acc`) + bias (+ residual), ReLU, into
@@ -462,6 +468,14 @@ impl ConvWeights {
                         amx::step(a0.add(ka), a1.add(ka), a_stride, b0.add(kb), b1.add(kb), two_m, two_n);
                     }
                 }
+                if let Some(d) = plain_dst {
+                    for (si, seg) in pair.iter().enumerate() {
+                        for q in 0..if two_n { 2 } else { 1 } {
+                            amx::store_accumulator(si * 2 + q, d.at(seg.o + (nt + q) * N_TILE), cout * 4);
+                        }
+                    }
+                    continue;
+                }
                 // While the tile unit works through this unit's products, the vector units run
                 // the previous unit's epilogue (unit w's accumulators go to `acc[w % 2]`).
                 if w > 0 {
@@ -470,7 +484,7 @@ impl ConvWeights {
                 }
                 amx::store_accumulators(acc[w % 2].0.as_mut_ptr());
             }
-            if let Some(&(nt, pair)) = items.last() {
+            if let (Some(&(nt, pair)), None) = (items.last(), plain_dst) {
                 finish(nt, pair, &acc[(items.len() - 1) % 2]);
             }
             amx::release();

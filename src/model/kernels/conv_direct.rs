@@ -254,7 +254,11 @@ impl Units {
                     }
                 };
                 // Four steps per iteration: their addresses differ by constants, so the
-                // pixels' address arithmetic is paid once per four steps (eight: slower).
+                // pixels' address arithmetic is paid once per four steps. Fragile: with two,
+                // three or eight steps, or one software prefetch more, LLVM spilled
+                // accumulators to the stack and the loop ran at half speed (log entry 54; check
+                // the disassembly after changing it). The same loop pinned to registers in
+                // inline assembly measured no faster than this one.
                 let whole = self.run / UNROLL * UNROLL;
                 for q in (0..whole).step_by(UNROLL) {
                     for u in 0..UNROLL {
