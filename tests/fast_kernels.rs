@@ -113,6 +113,7 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
         let mut fast = ConvWeights::from_oihw(&wt, Some(&bias), c.stride, c.pad).unwrap();
         let xb = bf16.then(|| {
             fast.enable_bf16().unwrap();
+            assert!(!fast.is_direct(), "case {i}: the f32 panels are kept beside the bf16 tiles");
             Bf16Map::from_f32(&xin)
         });
         for (relu, with_res, out_pad) in EPILOGUES {

@@ -168,8 +168,9 @@ impl ConvWeights {
         self.direct.is_some()
     }
 
-    /// Back to the GEMM path for `forward` (frees the direct kernel's panels): for comparing
-    /// the two, and for testing the fallback on a CPU that has AVX-512.
+    /// Back to the GEMM path for `forward` (frees the direct kernel's panels, until the next
+    /// `disable_bf16`): for comparing the two, and for testing the fallback on a CPU that has
+    /// AVX-512. (`enable_bf16` frees them too: a bf16 conv runs on its tiles.)
     pub fn disable_direct(&mut self) {
         self.direct = None;
     }

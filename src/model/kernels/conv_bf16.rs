@@ -268,12 +268,18 @@ impl ConvWeights {
             }
         }
         self.bf16 = Some(Bf16Tiles { tiles: packed, chunks });
+        // In bf16 this conv runs on the tiles: the f32 panels would only hold memory (an f32
+        // `forward` still works, on the GEMM path).
+        self.direct = None;
         Ok(())
     }
 
-    /// Back to f32 only (frees the tiles).
+    /// Back to f32 only (frees the tiles, packs the direct f32 kernel's panels again).
     pub fn disable_bf16(&mut self) {
         self.bf16 = None;
+        if self.direct.is_none() {
+            self.direct = self.pack_direct();
+        }
     }
 
     pub fn has_bf16(&self) -> bool {
