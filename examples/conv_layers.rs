@@ -1,5 +1,6 @@
-//! Per-layer speed of the fast convolutions, f32 (`gemm`) vs bf16 (AMX), on the shapes of the
-//! ImageNet ResNet18 trunk at a given frame size (paper widths): where the extractor's time
+//! Per-layer speed of the fast convolutions, f32 (our AVX-512 kernel, `conv_direct`) vs bf16
+//! (AMX), on the shapes of the ImageNet ResNet18 trunk at a given frame size (paper widths):
+//! where the extractor's time
 //! goes, layer by layer (issue #8). Random weights; the bf16 column is the conv alone, the
 //! rounding of its input map to bf16 is its own column (the total adds it, as the trunk does).
 //!

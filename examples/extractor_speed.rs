@@ -27,8 +27,9 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
-/// GFLOP/s of one plain 1024³ f32 GEMM per thread (the `gemm` crate, same kernels as the
-/// convs), run in the same rounds: on a shared machine it says what the cores deliver now.
+/// GFLOP/s of one plain 1024³ f32 GEMM per thread (the `gemm` crate, the f32 convs' fallback
+/// where AVX-512 is missing), run in the same rounds: on a shared machine it says what the
+/// cores deliver now.
 fn gemm_gflops(threads: usize) -> f64 {
     let n = 1024;
     let (a, b) = (vec![1.0f32; n * n], vec![0.5f32; n * n]);
