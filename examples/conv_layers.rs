@@ -1,8 +1,8 @@
 //! Per-layer speed of the fast convolutions, f32 (our AVX-512 kernel, `conv_direct`) vs bf16
 //! (AMX), on the shapes of the ImageNet ResNet18 trunk at a given frame size (paper widths):
-//! where the extractor's time
-//! goes, layer by layer (issue #8). Random weights; the bf16 column is the conv alone, the
-//! rounding of its input map to bf16 is its own column (the total adds it, as the trunk does).
+//! where the extractor's time goes, layer by layer (issue #8). Random weights; the bf16 column
+//! is the conv alone, the rounding of its input map to bf16 is its own column (the total adds
+//! it, as the trunk does).
 //!
 //! ```text
 //! RAYON_NUM_THREADS=2 [CONV_LAYERS_STAT=min] cargo run --release --example conv_layers -- [W H] [iters]
