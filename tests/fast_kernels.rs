@@ -413,10 +413,6 @@ fn bf16_input_and_conv(c: &Case, input_pad: usize, bias: bool) -> (Bf16Map, Conv
     (Bf16Map::from_f32(&x), conv)
 }
 
-/// The paper crop variant's bf16 unit in row bands (`conv_smoothed`) against the two passes it
-/// replaces (the bf16 conv's f32 map, then the depthwise): the same values, bit for bit, in
-/// every map asked for. Shapes: several strips and bands per image (200 wide: bands of 8 rows),
-/// maps narrower than a tile (more rows of slack), both segment plans, the 3-channel stem.
 /// A bf16 conv with nothing to add or clamp and an f32 output stores its accumulator tiles
 /// straight into the map (no epilogue pass): the values of the epilogue path (the same conv
 /// with a zero bias), on flat and row plans, an odd number of 16-channel tiles, and batches.
@@ -445,6 +441,10 @@ fn bf16_conv_without_epilogue_stores_what_the_epilogue_would() {
     }
 }
 
+/// The paper crop variant's bf16 unit in row bands (`conv_smoothed`) against the two passes it
+/// replaces (the bf16 conv's f32 map, then the depthwise): the same values, bit for bit, in
+/// every map asked for. Shapes: several strips and bands per image (200 wide: bands of 8 rows),
+/// maps narrower than a tile (more rows of slack), both segment plans, the 3-channel stem.
 #[test]
 fn smoothed_bf16_unit_equals_conv_then_depthwise() {
     if !amx_or_refusal() {
