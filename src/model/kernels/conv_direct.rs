@@ -37,8 +37,9 @@ const N_TILE: usize = 16;
 /// Panels up to this size per task run pixels outer (half of a Sapphire Rapids core's L2).
 const PANELS_RESIDENT_BYTES: usize = 1 << 20;
 
-/// The weights as one panel per 16 output channels: `[k·k·Cin][16]`, each row one 64-byte line.
-#[derive(Clone, Debug)]
+/// The weights as one panel per 16 output channels: `[k·k·Cin][16]`, each row one 64-byte line
+/// (the kernel's aligned loads need it: `Clone` re-aligns the copy).
+#[derive(Debug)]
 pub struct F32Panels {
     buf: Vec<f32>,
     /// Values skipped at the front of `buf` to reach a 64-byte boundary.
@@ -47,13 +48,30 @@ pub struct F32Panels {
     k_len: usize,
 }
 
+/// A copy of a `Vec` lands wherever the allocator puts it: the copy finds its own boundary.
+impl Clone for F32Panels {
+    fn clone(&self) -> Self {
+        let len = self.buf.len() - N_TILE;
+        let (mut buf, start) = Self::aligned(len);
+        buf[start..start + len].copy_from_slice(&self.buf[self.start..self.start + len]);
+        Self { buf, start, k_len: self.k_len }
+    }
+}
+
 impl F32Panels {
+    /// Zeros for `len` values from a 64-byte boundary: the buffer and the boundary's index.
+    fn aligned(len: usize) -> (Vec<f32>, usize) {
+        let buf = vec![0f32; len + N_TILE];
+        let start = buf.as_ptr().align_offset(64);
+        assert!(start < N_TILE, "f32 buffers are 4-byte aligned");
+        (buf, start)
+    }
+
     /// From the `[k·k·Cin, Cout]` row-major weights of `ConvWeights`.
     fn pack(w: &[f32], k_len: usize, cout: usize) -> Self {
         let n_tiles = cout / N_TILE;
         let len = n_tiles * k_len * N_TILE;
-        let mut buf = vec![0f32; len + N_TILE];
-        let start = buf.as_ptr().align_offset(64);
+        let (mut buf, start) = Self::aligned(len);
         for nt in 0..n_tiles {
             let panel = &mut buf[start + nt * k_len * N_TILE..][..k_len * N_TILE];
             for (q, row) in panel.chunks_exact_mut(N_TILE).enumerate() {
@@ -297,5 +315,34 @@ impl Units {
 impl Units {
     unsafe fn unit<const R: usize, const NV: usize>(self, _: *const f32, _: [*const f32; NV], _: Option<*const f32>, _: Option<*const f32>, _: *mut f32) {
         unreachable!("the direct conv runs only where `available()`")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Panels start on a 64-byte boundary (the kernel's aligned loads), copies included: a
+    /// derived `Clone` would copy the original's offset into a buffer aligned otherwise.
+    #[test]
+    fn panels_and_their_copies_start_on_64_byte_lines() {
+        let (k_len, cout) = (27, 48);
+        let w: Vec<f32> = (0..k_len * cout).map(|i| i as f32).collect();
+        let panels = F32Panels::pack(&w, k_len, cout);
+        let mut keep = Vec::new();
+        for i in 0..32 {
+            // Allocations of odd sizes in between move where the next copy lands.
+            keep.push(vec![0u8; 4 * i + 1]);
+            let copy = panels.clone();
+            for nt in 0..cout / N_TILE {
+                assert_eq!(copy.panel(nt) as usize % 64, 0, "copy {i}, panel {nt}");
+                // SAFETY: `panel(nt)` starts `k_len` rows of 16 values inside the buffer.
+                let rows = unsafe { std::slice::from_raw_parts(copy.panel(nt), k_len * N_TILE) };
+                for (q, row) in rows.chunks_exact(N_TILE).enumerate() {
+                    assert_eq!(row, &w[q * cout + nt * N_TILE..][..N_TILE], "copy {i}, panel {nt}, row {q}");
+                }
+            }
+            keep.push(Vec::with_capacity(copy.buf.len() % 7 + 3));
+        }
     }
 }
