@@ -19,7 +19,7 @@ use surgscene::model::extractor::ConvBackend;
 use surgscene::model::init::init_model;
 use surgscene::model::extractor::Precision;
 use surgscene::model::kernels::amx::{self, bf16_to_f32, f32_to_bf16};
-use surgscene::model::kernels::{conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc, Residual};
+use surgscene::model::kernels::{conv_direct, conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc, Residual};
 
 const TOL: f32 = 1e-4;
 
@@ -141,7 +141,7 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
                 }
                 None => {
                     // The direct AVX-512 kernel where it applies, and the GEMM fallback always.
-                    assert_eq!(fast.is_direct(), std::arch::is_x86_feature_detected!("avx512f") && c.cout % 16 == 0, "case {i}: which f32 kernel runs");
+                    assert_eq!(fast.is_direct(), conv_direct::available() && c.cout % 16 == 0, "case {i}: which f32 kernel runs");
                     let gemm = fast.forward_gemm(&xin, ep, out_pad).unwrap();
                     let want = reference_epilogue(&conv, &bias, &res, with_res, relu);
                     let d = rel_diff(&gemm.to_nchw(&cpu()).unwrap(), &want);
