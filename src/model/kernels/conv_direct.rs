@@ -25,7 +25,7 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 use super::conv::{ConvWeights, SendPtr};
-use super::conv_bf16::{channel_split, Segment, SegmentPlan};
+use super::segments::{channel_split, Segment, SegmentPlan};
 use super::nhwc::PaddedNhwc;
 
 /// Output pixels per work unit (see the module doc for the register budget).

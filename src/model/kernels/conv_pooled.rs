@@ -19,7 +19,8 @@ use std::mem::MaybeUninit;
 
 use super::buffers::with_scratch;
 use super::conv::{ConvWeights, SendPtr};
-use super::conv_bf16::{round_to_bf16_into, strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs, SegmentPlan};
+use super::conv_bf16::{round_to_bf16_into, strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs};
+use super::segments::SegmentPlan;
 use super::epilogue::Epilogue;
 use super::nhwc::PaddedNhwc;
 use super::pool::max_row;

@@ -18,7 +18,8 @@ use rayon::prelude::*;
 
 use super::buffers::with_scratch;
 use super::conv::{ConvWeights, SendPtr};
-use super::conv_bf16::{strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs, SegmentPlan};
+use super::conv_bf16::{strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs};
+use super::segments::SegmentPlan;
 use super::depthwise::DepthwiseWeights;
 use super::epilogue::Epilogue;
 use super::nhwc::PaddedNhwc;

@@ -18,6 +18,7 @@ pub mod depthwise;
 pub mod epilogue;
 pub mod nhwc;
 pub mod pool;
+mod segments;
 mod threads;
 pub mod simd;
 
