@@ -16,15 +16,19 @@
 //! in the 32 vector registers; each K step loads two weight vectors and broadcasts one input
 //! value per pixel for 24 FMAs, four K steps per loop iteration (log entry 54: one step per
 //! iteration left the pixels' address arithmetic on the FMA ports, 69 % of the FMA loop's rate
-//! per thread; four, 77–80 %). Tasks split pixels, or output channels where the weights outweigh the input
-//! map (`channel_split`, as the bf16 conv); within a task the units run pixels outer when the
-//! task's panels fit in L2, channels outer otherwise.
+//! per thread; four, 77–80 %). That unit's loop is in assembly (`conv_direct_asm`, log entry 58);
+//! the smaller units (short segments, a last single tile) use intrinsics. Tasks split pixels,
+//! or output channels where the weights outweigh the input map (`channel_split`, as the bf16
+//! conv); within a task the units run pixels outer when the task's panels fit in L2, channels
+//! outer otherwise.
 
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
 use super::conv::{ConvWeights, SendPtr};
+#[cfg(target_arch = "x86_64")]
+use super::conv_direct_asm::k_steps_12x32;
 use super::segments::{channel_split, Segment, SegmentPlan};
 use super::nhwc::PaddedNhwc;
 
@@ -253,6 +257,34 @@ impl Units {
     unsafe fn unit<const R: usize, const NV: usize>(self, a: *const f32, b: [*const f32; NV], bias: Option<*const f32>, res: Option<*const f32>, out: *mut f32) {
         use std::arch::x86_64::*;
         let mut acc = [[_mm512_setzero_ps(); NV]; R];
+        if R == 12 && NV == 2 {
+            // The main unit, in assembly (`conv_direct_asm`: with intrinsics its speed depended
+            // on the register allocator).
+            // SAFETY: `[[__m512; 2]; 12]` and `[__m512; 24]` have one layout; the caller's bounds.
+            unsafe {
+                let flat = &mut *acc.as_mut_ptr().cast::<[__m512; 24]>();
+                for dy in 0..self.k {
+                    let off = dy * self.run * N_TILE;
+                    k_steps_12x32(flat, a.add(dy * self.dy_step), self.a_stride * 4, b[0].add(off), b[NV - 1].add(off), self.run);
+                }
+            }
+        } else {
+            // SAFETY: the caller's bounds.
+            unsafe { self.accumulate(&mut acc, a, b) };
+        }
+        self.finish(&acc, bias, res, out);
+    }
+
+    /// [`unit`](Self::unit)'s products with intrinsics, for the other unit shapes (segments
+    /// under 12 pixels, a last single 16-channel tile): at most 12 accumulators, well inside
+    /// the register file.
+    ///
+    /// # Safety
+    /// As `unit`.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn accumulate<const R: usize, const NV: usize>(self, acc: &mut [[std::arch::x86_64::__m512; NV]; R], a: *const f32, b: [*const f32; NV]) {
+        use std::arch::x86_64::*;
         for dy in 0..self.k {
             // SAFETY: the caller's bounds, row by row.
             unsafe {
@@ -272,22 +304,30 @@ impl Units {
                     }
                 };
                 // Four steps per iteration: their addresses differ by constants, so the
-                // pixels' address arithmetic is paid once per four steps. Fragile: with two,
-                // three or eight steps, or one software prefetch more, LLVM spilled
-                // accumulators to the stack and the loop ran at half speed (log entry 54; check
-                // the disassembly after changing it). The same loop pinned to registers in
-                // inline assembly measured no faster than this one.
+                // pixels' address arithmetic is paid once per four steps. (With 24
+                // accumulators this loop spilled to the stack depending on LLVM's register
+                // allocation — the reason the 12 × 32 unit is in assembly; at ≤ 12 it has room.)
                 let whole = self.run / UNROLL * UNROLL;
                 for q in (0..whole).step_by(UNROLL) {
                     for u in 0..UNROLL {
-                        step(&mut acc, q + u);
+                        step(acc, q + u);
                     }
                 }
                 for q in whole..self.run {
-                    step(&mut acc, q);
+                    step(acc, q);
                 }
             }
         }
+    }
+
+    /// `act(acc + bias + residual)` (the order of `epilogue::apply_in_place`) to `out`.
+    ///
+    /// # Safety
+    /// As `unit`.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn finish<const R: usize, const NV: usize>(self, acc: &[[std::arch::x86_64::__m512; NV]; R], bias: Option<*const f32>, res: Option<*const f32>, out: *mut f32) {
+        use std::arch::x86_64::*;
         let zero = _mm512_setzero_ps();
         for (p, acc_p) in acc.iter().enumerate() {
             for v in 0..NV {
