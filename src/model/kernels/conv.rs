@@ -153,14 +153,7 @@ impl ConvWeights {
     /// Only the output's border is zeroed first: both paths write every interior value (a
     /// zero-fill pass over a multi-MB map that does not fit in cache is as slow as a copy).
     pub fn forward(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
-        match &self.direct {
-            Some(panels) => {
-                let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
-                let residual = ep.residual.map(|r| r.f32("fast conv")).transpose()?;
-                Ok(self.forward_direct(panels, x, residual, ep.relu, (oh, ow), out_pad))
-            }
-            None => self.forward_gemm(x, ep, out_pad),
-        }
+        self.forward_on(x, ep, out_pad, self.direct.as_ref())
     }
 
     /// Whether `forward` runs the direct AVX-512 kernel (`conv_direct`) rather than the GEMM.
@@ -178,8 +171,16 @@ impl ConvWeights {
     /// [`forward`](Self::forward) through the `gemm` crate: where the direct kernel cannot run
     /// (no AVX-512, output channels not a multiple of 16).
     pub fn forward_gemm(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
+        self.forward_on(x, ep, out_pad, None)
+    }
+
+    /// The checks both paths share, then the direct kernel where given its panels, else the GEMM.
+    fn forward_on(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize, direct: Option<&super::conv_direct::F32Panels>) -> Result<PaddedNhwc> {
         let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
         let residual = ep.residual.map(|r| r.f32("fast conv")).transpose()?;
+        if let Some(panels) = direct {
+            return Ok(self.forward_direct(panels, x, residual, ep.relu, (oh, ow), out_pad));
+        }
         let geometry = (x.batch, oh, ow, self.cout, out_pad);
         let mut out = PaddedNhwc::unfilled(x.batch, oh, ow, self.cout, out_pad);
         let dst = SendPtr(out.ptr());

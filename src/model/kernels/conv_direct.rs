@@ -33,7 +33,7 @@ use super::segments::{channel_split, Segment, SegmentPlan};
 use super::nhwc::PaddedNhwc;
 
 /// Output pixels per work unit (see the module doc for the register budget).
-pub(super) const UNIT_PIXELS: usize = 12;
+const UNIT_PIXELS: usize = 12;
 /// K steps per iteration of the inner loop.
 const UNROLL: usize = 4;
 /// Output channels per panel and per accumulator vector.
