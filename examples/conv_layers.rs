@@ -6,7 +6,11 @@
 //!
 //! ```text
 //! RAYON_NUM_THREADS=2 [CONV_LAYERS_STAT=min] cargo run --release --example conv_layers -- [W H] [iters]
+//! RAYON_NUM_THREADS=2 cargo run --release --example conv_layers -- crop [iters]
 //! ```
+//!
+//! `crop`: the paper crop variant's trunk instead (CIFAR-stem ResNet18 on one 224×224 crop,
+//! stride 1 until layer 2); its CBS blurs are not convolutions of this table.
 
 use std::time::Instant;
 
@@ -24,9 +28,17 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    let args: Vec<usize> = std::env::args().skip(1).map(|a| a.parse()).collect::<Result<_, _>>()?;
-    let (w, h) = (args.first().copied().unwrap_or(640), args.get(1).copied().unwrap_or(512));
-    let iters = args.get(2).copied().unwrap_or(7);
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let crop = args.first().is_some_and(|a| a == "crop");
+    if crop {
+        args.remove(0);
+    }
+    let args: Vec<usize> = args.iter().map(|a| a.parse()).collect::<Result<_, _>>()?;
+    let (w, h, iters) = if crop {
+        (224, 224, args.first().copied().unwrap_or(7))
+    } else {
+        (args.first().copied().unwrap_or(640), args.get(1).copied().unwrap_or(512), args.get(2).copied().unwrap_or(7))
+    };
     let bf16 = amx::available();
     if let Err(why) = &bf16 {
         eprintln!("bf16 column skipped: {why}");
@@ -34,7 +46,20 @@ fn main() -> anyhow::Result<()> {
     // (name, cin, cout, k, stride, pad, input h, input w, count in the trunk)
     let (h2, w2) = (h / 2, w / 2);
     let (h4, w4) = (h / 4, w / 4);
-    let layers = [
+    let crop_layers = [
+        ("stem 3x3/1", 3, 64, 3, 1, 1, h, w, 1),
+        ("l1 3x3/1", 64, 64, 3, 1, 1, h, w, 4),
+        ("l2 3x3/2", 64, 128, 3, 2, 1, h, w, 1),
+        ("l2 1x1/2", 64, 128, 1, 2, 0, h, w, 1),
+        ("l2 3x3/1", 128, 128, 3, 1, 1, h2, w2, 3),
+        ("l3 3x3/2", 128, 256, 3, 2, 1, h2, w2, 1),
+        ("l3 1x1/2", 128, 256, 1, 2, 0, h2, w2, 1),
+        ("l3 3x3/1", 256, 256, 3, 1, 1, h4, w4, 3),
+        ("l4 3x3/2", 256, 512, 3, 2, 1, h4, w4, 1),
+        ("l4 1x1/2", 256, 512, 1, 2, 0, h4, w4, 1),
+        ("l4 3x3/1", 512, 512, 3, 1, 1, h4 / 2, w4 / 2, 3),
+    ];
+    let frame_layers = [
         ("stem 7x7/2", 3, 64, 7, 2, 3, h, w, 1),
         ("l1 3x3/1", 64, 64, 3, 1, 1, h4, w4, 4),
         ("l2 3x3/2", 64, 128, 3, 2, 1, h4, w4, 1),
@@ -47,7 +72,7 @@ fn main() -> anyhow::Result<()> {
         ("l4 1x1/2", 256, 512, 1, 2, 0, h4 / 4, w4 / 4, 1),
         ("l4 3x3/1", 512, 512, 3, 1, 1, h4 / 8, w4 / 8, 3),
     ];
-    let _ = (h2, w2);
+    let layers = if crop { crop_layers } else { frame_layers };
     let stat = if std::env::var("CONV_LAYERS_STAT").is_ok_and(|s| s == "min") { "min" } else { "median" };
     println!("{w}x{h}, {} threads, {stat} of {iters}", rayon::current_num_threads());
     println!("{:<12} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "layer", "count", "GFLOP", "f32 ms", "bf16 ms", "f32 GF/s", "bf16 GF/s", "round ms");

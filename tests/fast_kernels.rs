@@ -185,12 +185,17 @@ fn conv_matches_candle_conv2d_with_fused_epilogue() {
         Case { batch: 3, cin: 3, cout: 8, h: 10, w: 9, k: 3, stride: 1, pad: 1 },
         Case { batch: 1, cin: 8, cout: 8, h: 6, w: 8, k: 3, stride: 1, pad: 0 },
         // The direct kernel's other shapes: an odd number of 16-channel tiles (the last unit
-        // one tile wide), segments shorter than 12 pixels on a row plan, weights ≥ 2× the input
+        // one tile wide), segments shorter than a unit on a row plan, weights ≥ 2× the input
         // (tasks split channels), and panels over 1 MB (channels outer within a task).
         Case { batch: 2, cin: 16, cout: 48, h: 5, w: 30, k: 3, stride: 1, pad: 1 },
         Case { batch: 2, cin: 32, cout: 32, h: 9, w: 7, k: 3, stride: 2, pad: 1 },
         Case { batch: 1, cin: 64, cout: 128, h: 2, w: 3, k: 3, stride: 1, pad: 1 },
         Case { batch: 1, cin: 512, cout: 64, h: 18, w: 18, k: 3, stride: 1, pad: 1 },
+        // Row plans of each unit width: rows of 28 (two 14-pixel units), 16 (12-pixel units, the
+        // last moved back) and 13 (one 13-pixel unit, on intrinsics).
+        Case { batch: 2, cin: 16, cout: 32, h: 5, w: 56, k: 3, stride: 2, pad: 1 },
+        Case { batch: 1, cin: 16, cout: 32, h: 6, w: 32, k: 3, stride: 2, pad: 1 },
+        Case { batch: 1, cin: 16, cout: 32, h: 4, w: 26, k: 3, stride: 2, pad: 1 },
     ];
     check_conv_cases(&cases, |t| t.clone(), TOL, false);
 }

@@ -12,12 +12,13 @@
 //! The same implicit GEMM as the bf16 AMX conv, on the same `SegmentPlan`: for an output pixel
 //! and kernel row `dy`, the taps are `k·Cin` consecutive values of the padded NHWC input (any
 //! stride), and the next pixel's run starts `stride·Cin` values later. A work unit is one
-//! segment of up to 12 pixels × two 16-channel tiles: 24 accumulators and two weight vectors
-//! in the 32 vector registers; each K step loads two weight vectors and broadcasts one input
-//! value per pixel for 24 FMAs, four K steps per loop iteration (log entry 54: one step per
-//! iteration left the pixels' address arithmetic on the FMA ports, 69 % of the FMA loop's rate
-//! per thread; four, 77–80 %). That unit's loop is in assembly (`conv_direct_asm`, log entry 58);
-//! the smaller units (short segments, a last single tile) use intrinsics. Tasks split pixels,
+//! segment of 14 (or 12, `unit_pixels`) pixels × two 16-channel tiles: 28 (24) accumulators and
+//! two weight vectors in the 32 vector registers; each K step loads two weight vectors and
+//! broadcasts one input value per pixel for 28 (24) FMAs, four K steps per loop iteration (log
+//! entry 54: one step per iteration left the pixels' address arithmetic on the FMA ports, 69 %
+//! of the FMA loop's rate per thread; four, 77–80 %). Those units' loops are in assembly
+//! (`conv_direct_asm`, log entries 58 and 59); the other units (short segments, a last single
+//! tile) use intrinsics. Tasks split pixels,
 //! or output channels where the weights outweigh the input map (`channel_split`, as the bf16
 //! conv); within a task the units run pixels outer when the task's panels fit in L2, channels
 //! outer otherwise.
@@ -28,12 +29,13 @@ use rayon::prelude::*;
 
 use super::conv::{ConvWeights, SendPtr};
 #[cfg(target_arch = "x86_64")]
-use super::conv_direct_asm::k_steps_12x32;
+use super::conv_direct_asm::{k_steps_12x32, k_steps_14x32};
 use super::segments::{channel_split, Segment, SegmentPlan};
 use super::nhwc::PaddedNhwc;
 
-/// Output pixels per work unit (see the module doc for the register budget).
-const UNIT_PIXELS: usize = 12;
+/// Output pixels per work unit: 14, or 12 where rows cut into 12s recompute fewer pixels
+/// (`unit_pixels`; `conv_direct_asm` has both units and the register budget).
+const UNIT_PIXELS: [usize; 2] = [12, 14];
 /// K steps per iteration of the inner loop.
 const UNROLL: usize = 4;
 /// Output channels per panel and per accumulator vector.
@@ -119,7 +121,11 @@ impl ConvWeights {
         let cout = self.cout;
         let mut out = PaddedNhwc::unfilled(x.batch, oh, ow, cout, out_pad);
         let dst = SendPtr(out.ptr());
-        let plan = SegmentPlan::with_rows(self, (x.batch, x.hp(), x.wp(), x.pad), (oh, ow, out_pad), UNIT_PIXELS);
+        let geometry = (x.batch, x.hp(), x.wp(), x.pad);
+        let mut plan = SegmentPlan::with_rows(self, geometry, (oh, ow, out_pad), UNIT_PIXELS[1]);
+        if !plan.flat && unit_pixels(ow) != UNIT_PIXELS[1] {
+            plan = SegmentPlan::with_rows(self, geometry, (oh, ow, out_pad), UNIT_PIXELS[0]);
+        }
         let threads = rayon::current_num_threads().max(1);
         let n_tiles = cout / N_TILE;
         let job = Job { conv: self, panels, x, residual, relu, rows: plan.rows, dst };
@@ -141,6 +147,18 @@ impl ConvWeights {
             out.zero_border();
         }
         out
+    }
+}
+
+/// The unit width for a row plan (its rows cut one by one, the last unit of each moved back to
+/// end at the row's end): the one that computes fewer pixels per row of `ow`, 14 on a tie. A
+/// flat plan's run spans the whole image, so it takes 14.
+fn unit_pixels(ow: usize) -> usize {
+    let computed = |r: usize| if ow <= r { ow } else { ow.div_ceil(r) * r };
+    if computed(UNIT_PIXELS[0]) < computed(UNIT_PIXELS[1]) {
+        UNIT_PIXELS[0]
+    } else {
+        UNIT_PIXELS[1]
     }
 }
 
@@ -171,11 +189,11 @@ impl Job<'_> {
                 match self.rows {
                     // SAFETY: this function's contract.
                     $($r => unsafe { self.run_units::<$r>(segs, nts) },)*
-                    r => unreachable!("segments of {r} pixels (at most {UNIT_PIXELS})"),
+                    r => unreachable!("segments of {r} pixels (at most {})", UNIT_PIXELS[1]),
                 }
             };
         }
-        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12);
+        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14);
     }
 
     /// `run` for segments of `R` pixels.
@@ -257,15 +275,19 @@ impl Units {
     unsafe fn unit<const R: usize, const NV: usize>(self, a: *const f32, b: [*const f32; NV], bias: Option<*const f32>, res: Option<*const f32>, out: *mut f32) {
         use std::arch::x86_64::*;
         let mut acc = [[_mm512_setzero_ps(); NV]; R];
-        if R == 12 && NV == 2 {
-            // The main unit, in assembly (`conv_direct_asm`: with intrinsics its speed depended
-            // on the register allocator).
-            // SAFETY: `[[__m512; 2]; 12]` and `[__m512; 24]` have one layout; the caller's bounds.
+        if NV == 2 && (R == 12 || R == 14) {
+            // The main units, in assembly (`conv_direct_asm`: with intrinsics their speed
+            // depended on the register allocator).
+            // SAFETY: `[[__m512; 2]; R]` and `[__m512; 2·R]` have one layout; the caller's bounds.
             unsafe {
-                let flat = &mut *acc.as_mut_ptr().cast::<[__m512; 24]>();
                 for dy in 0..self.k {
-                    let off = dy * self.run * N_TILE;
-                    k_steps_12x32(flat, a.add(dy * self.dy_step), self.a_stride * 4, b[0].add(off), b[NV - 1].add(off), self.run);
+                    let (off, a) = (dy * self.run * N_TILE, a.add(dy * self.dy_step));
+                    let (stride, w0, w1) = (self.a_stride * 4, b[0].add(off), b[NV - 1].add(off));
+                    if R == 14 {
+                        k_steps_14x32(&mut *acc.as_mut_ptr().cast::<[__m512; 28]>(), a, stride, w0, w1, self.run);
+                    } else {
+                        k_steps_12x32(&mut *acc.as_mut_ptr().cast::<[__m512; 24]>(), a, stride, w0, w1, self.run);
+                    }
                 }
             }
         } else {
@@ -275,9 +297,8 @@ impl Units {
         self.finish(&acc, bias, res, out);
     }
 
-    /// [`unit`](Self::unit)'s products with intrinsics, for the other unit shapes (segments
-    /// under 12 pixels, a last single 16-channel tile): at most 12 accumulators, well inside
-    /// the register file.
+    /// [`unit`](Self::unit)'s products with intrinsics, for the other unit shapes (maps
+    /// narrower than a unit, a last single 16-channel tile).
     ///
     /// # Safety
     /// As `unit`.
@@ -306,7 +327,7 @@ impl Units {
                 // Four steps per iteration: their addresses differ by constants, so the
                 // pixels' address arithmetic is paid once per four steps. (With 24
                 // accumulators this loop spilled to the stack depending on LLVM's register
-                // allocation — the reason the 12 × 32 unit is in assembly; at ≤ 12 it has room.)
+                // allocation — the reason the main units are in assembly.)
                 let whole = self.run / UNROLL * UNROLL;
                 for q in (0..whole).step_by(UNROLL) {
                     for u in 0..UNROLL {
@@ -361,6 +382,16 @@ impl Units {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Rows take the unit width that recomputes fewer pixels, 14 on a tie.
+    #[test]
+    fn rows_take_the_unit_width_that_computes_fewer_pixels() {
+        // (row width, width): 28 = 2 × 14; 32 → 36 pixels in 12s, 42 in 14s; 40 → 48 vs 42;
+        // 20 → 24 vs 28; 84 → 84 both; a row narrower than both is one unit.
+        for (ow, want) in [(28, 14), (56, 14), (112, 14), (32, 12), (20, 12), (40, 14), (84, 14), (13, 14), (9, 14)] {
+            assert_eq!(unit_pixels(ow), want, "rows of {ow}");
+        }
+    }
 
     /// Panels start on a 64-byte boundary (the kernel's aligned loads), copies included: a
     /// derived `Clone` would copy the original's offset into a buffer aligned otherwise.

@@ -1,5 +1,6 @@
-//! The direct f32 conv's main work unit in assembly: 12 output pixels × 32 output channels,
-//! the 24 accumulators pinned to `zmm0`–`zmm23` (docs/PERFORMANCE.md, log entries 54 and 58).
+//! The direct f32 conv's main work units in assembly: 12 or 14 output pixels × 32 output
+//! channels, the 24 or 28 accumulators pinned to `zmm0`–`zmm27` (docs/PERFORMANCE.md, log
+//! entries 54, 58, 59).
 //!
 //! Why assembly: written with intrinsics, the same loop ran at full speed or at half of it
 //! depending on how LLVM allocated the 32 vector registers. With four K steps per iteration it
@@ -10,33 +11,42 @@
 //! (seen in the disassembly and in `compare.sh`). Here nothing is left to the register
 //! allocator; the speed is that of the good intrinsics build.
 //!
-//! One K step: load the two 16-channel weight rows (`zmm24`, `zmm25`), then per pixel broadcast
-//! its input value (`zmm26`) into two FMAs. Pixel `p`'s input run is `b[p / 3] + (p % 3)·stride`:
-//! four base registers and one index register scaled ×1 or ×2, so every address is one
-//! addressing mode and the integer work is six pointer increments per four steps.
+//! Why two widths (log entry 59): a row of output pixels is cut into units of one width, the
+//! last moved back to end at the row's end, so it recomputes what the unit before it did. The
+//! stride-2 layers' rows of 112, 56 and 28 pixels (the paper crop variant) are whole 14-pixel
+//! units, where 12-pixel ones recomputed up to 8 of every 28; rows of 32 or 20 are the other way
+//! round. The 14-pixel unit (28 accumulators beside the two weight rows and the broadcast: 31 of
+//! the 32 registers) also loads each weight row for 14 pixels instead of 12.
+//!
+//! One K step: load the two 16-channel weight rows (`zmm28`, `zmm29`), then per pixel broadcast
+//! its input value (`zmm30`) into two FMAs. Pixel `p`'s input run is `b[p / 3] + (p % 3)·stride`:
+//! a base register per three pixels and one index register scaled ×1 or ×2, so every address
+//! is one addressing mode and the integer work is one pointer increment per base and weight
+//! tile per four steps.
 
 use std::arch::asm;
 use std::arch::x86_64::__m512;
 
 /// One pixel of a K step: broadcast its input value (base register `$base`, index `$idx`, byte
-/// offset `$a`) into `zmm26`, then one FMA into each of its two accumulators.
+/// offset `$a`) into `zmm30`, then one FMA into each of its two accumulators.
 macro_rules! pixel {
     ($base:literal, $idx:literal, $a:literal, $acc0:literal, $acc1:literal) => {
         concat!(
-            "vbroadcastss zmm26, dword ptr [{", $base, "}", $idx, " + ", $a, "]\n",
-            "vfmadd231ps zmm", $acc0, ", zmm24, zmm26\n",
-            "vfmadd231ps zmm", $acc1, ", zmm25, zmm26\n",
+            "vbroadcastss zmm30, dword ptr [{", $base, "}", $idx, " + ", $a, "]\n",
+            "vfmadd231ps zmm", $acc0, ", zmm28, zmm30\n",
+            "vfmadd231ps zmm", $acc1, ", zmm29, zmm30\n",
         )
     };
 }
 
 /// One K step at byte offset `$w` into the weight rows and `$a` into the input runs: load the
-/// two weight rows, then the 12 pixels (`b[p / 3] + (p % 3)·stride`, accumulators `2p`, `2p + 1`).
+/// two weight rows (`zmm28`, `zmm29`), then the pixels (`b[p / 3] + (p % 3)·stride`,
+/// accumulators `2p`, `2p + 1`): 12, or with `14` two more.
 macro_rules! step {
-    ($w:literal, $a:literal) => {
+    (12, $w:literal, $a:literal) => {
         concat!(
-            "vmovaps zmm24, [{w0} + ", $w, "]\n",
-            "vmovaps zmm25, [{w1} + ", $w, "]\n",
+            "vmovaps zmm28, [{w0} + ", $w, "]\n",
+            "vmovaps zmm29, [{w1} + ", $w, "]\n",
             pixel!("b0", "", $a, "0", "1"),
             pixel!("b0", " + {s}*1", $a, "2", "3"),
             pixel!("b0", " + {s}*2", $a, "4", "5"),
@@ -51,67 +61,79 @@ macro_rules! step {
             pixel!("b3", " + {s}*2", $a, "22", "23"),
         )
     };
+    (14, $w:literal, $a:literal) => {
+        concat!(step!(12, $w, $a), pixel!("b4", "", $a, "24", "25"), pixel!("b4", " + {s}*1", $a, "26", "27"))
+    };
 }
 
-/// `acc[2p + v] += Σ_q x_p[q] · w_v[q]` over `steps` consecutive K values, where pixel `p`'s
-/// values start at byte `p·stride_bytes` from `a` and tile `v`'s weight rows (16 values each,
-/// 64-byte aligned) at `w0`, `w1`.
-///
-/// # Safety
-/// AVX-512F; for every `p < 12` the `steps` values from `a + p·stride_bytes` and the
-/// `16·steps` values from `w0` and `w1` are readable, and `w0`, `w1` are 64-byte aligned.
-#[target_feature(enable = "avx512f")]
-pub(super) unsafe fn k_steps_12x32(acc: &mut [__m512; 24], a: *const f32, stride_bytes: usize, w0: *const f32, w1: *const f32, steps: usize) {
-    let b: [*const f32; 4] = std::array::from_fn(|j| a.wrapping_byte_add(3 * j * stride_bytes));
-    // SAFETY: the caller's bounds: `steps / 4` iterations of four steps, then `steps % 4` of one.
-    unsafe {
-        asm!(
-            "test {groups}, {groups}",
-            "jz 3f",
-            "2:",
-            step!("0", "0"),
-            step!("64", "4"),
-            step!("128", "8"),
-            step!("192", "12"),
-            "add {b0}, 16",
-            "add {b1}, 16",
-            "add {b2}, 16",
-            "add {b3}, 16",
-            "add {w0}, 256",
-            "add {w1}, 256",
-            "dec {groups}",
-            "jnz 2b",
-            "3:",
-            "test {rest}, {rest}",
-            "jz 5f",
-            "4:",
-            step!("0", "0"),
-            "add {b0}, 4",
-            "add {b1}, 4",
-            "add {b2}, 4",
-            "add {b3}, 4",
-            "add {w0}, 64",
-            "add {w1}, 64",
-            "dec {rest}",
-            "jnz 4b",
-            "5:",
-            b0 = inout(reg) b[0] => _,
-            b1 = inout(reg) b[1] => _,
-            b2 = inout(reg) b[2] => _,
-            b3 = inout(reg) b[3] => _,
-            w0 = inout(reg) w0 => _,
-            w1 = inout(reg) w1 => _,
-            s = in(reg) stride_bytes,
-            groups = inout(reg) steps / 4 => _,
-            rest = inout(reg) steps % 4 => _,
-            inout("zmm0") acc[0], inout("zmm1") acc[1], inout("zmm2") acc[2], inout("zmm3") acc[3],
-            inout("zmm4") acc[4], inout("zmm5") acc[5], inout("zmm6") acc[6], inout("zmm7") acc[7],
-            inout("zmm8") acc[8], inout("zmm9") acc[9], inout("zmm10") acc[10], inout("zmm11") acc[11],
-            inout("zmm12") acc[12], inout("zmm13") acc[13], inout("zmm14") acc[14], inout("zmm15") acc[15],
-            inout("zmm16") acc[16], inout("zmm17") acc[17], inout("zmm18") acc[18], inout("zmm19") acc[19],
-            inout("zmm20") acc[20], inout("zmm21") acc[21], inout("zmm22") acc[22], inout("zmm23") acc[23],
-            out("zmm24") _, out("zmm25") _, out("zmm26") _,
-            options(nostack, readonly),
-        );
-    }
+/// `fn $name(acc, a, stride_bytes, w0, w1, steps)` for units of `$pixels` pixels: the base
+/// registers `$b` (index `$i` in `b`) and the accumulators `$reg` (index `$k` in `acc`).
+macro_rules! k_steps {
+    ($(#[$doc:meta])* $name:ident, $pixels:tt, [$($b:ident $i:literal),*], [$($reg:tt $k:literal),*]) => {
+        $(#[$doc])*
+        ///
+        /// `acc[2p + v] += Σ_q x_p[q] · w_v[q]` over `steps` consecutive K values, where pixel
+        /// `p`'s values start at byte `p·stride_bytes` from `a` and tile `v`'s weight rows (16
+        /// values each, 64-byte aligned) at `w0`, `w1`.
+        ///
+        /// # Safety
+        /// AVX-512F; for every pixel `p` the `steps` values from `a + p·stride_bytes` and the
+        /// `16·steps` values from `w0` and `w1` are readable, and `w0`, `w1` are 64-byte aligned.
+        #[target_feature(enable = "avx512f")]
+        pub(super) unsafe fn $name(acc: &mut [__m512; 2 * $pixels], a: *const f32, stride_bytes: usize, w0: *const f32, w1: *const f32, steps: usize) {
+            let b: [*const f32; ($pixels as usize).div_ceil(3)] = std::array::from_fn(|j| a.wrapping_byte_add(3 * j * stride_bytes));
+            // SAFETY: the caller's bounds: `steps / 4` iterations of four steps, then `steps % 4` of one.
+            unsafe {
+                asm!(
+                    "test {groups}, {groups}",
+                    "jz 3f",
+                    "2:",
+                    step!($pixels, "0", "0"),
+                    step!($pixels, "64", "4"),
+                    step!($pixels, "128", "8"),
+                    step!($pixels, "192", "12"),
+                    $(concat!("add {", stringify!($b), "}, 16"),)*
+                    "add {w0}, 256",
+                    "add {w1}, 256",
+                    "dec {groups}",
+                    "jnz 2b",
+                    "3:",
+                    "test {rest}, {rest}",
+                    "jz 5f",
+                    "4:",
+                    step!($pixels, "0", "0"),
+                    $(concat!("add {", stringify!($b), "}, 4"),)*
+                    "add {w0}, 64",
+                    "add {w1}, 64",
+                    "dec {rest}",
+                    "jnz 4b",
+                    "5:",
+                    $($b = inout(reg) b[$i] => _,)*
+                    w0 = inout(reg) w0 => _,
+                    w1 = inout(reg) w1 => _,
+                    s = in(reg) stride_bytes,
+                    groups = inout(reg) steps / 4 => _,
+                    rest = inout(reg) steps % 4 => _,
+                    $(inout($reg) acc[$k],)*
+                    out("zmm28") _, out("zmm29") _, out("zmm30") _,
+                    options(nostack, readonly),
+                );
+            }
+        }
+    };
 }
+
+k_steps!(
+    /// The 12-pixel unit.
+    k_steps_12x32, 12, [b0 0, b1 1, b2 2, b3 3],
+    ["zmm0" 0, "zmm1" 1, "zmm2" 2, "zmm3" 3, "zmm4" 4, "zmm5" 5, "zmm6" 6, "zmm7" 7, "zmm8" 8, "zmm9" 9, "zmm10" 10, "zmm11" 11,
+     "zmm12" 12, "zmm13" 13, "zmm14" 14, "zmm15" 15, "zmm16" 16, "zmm17" 17, "zmm18" 18, "zmm19" 19, "zmm20" 20, "zmm21" 21, "zmm22" 22, "zmm23" 23]
+);
+
+k_steps!(
+    /// The 14-pixel unit.
+    k_steps_14x32, 14, [b0 0, b1 1, b2 2, b3 3, b4 4],
+    ["zmm0" 0, "zmm1" 1, "zmm2" 2, "zmm3" 3, "zmm4" 4, "zmm5" 5, "zmm6" 6, "zmm7" 7, "zmm8" 8, "zmm9" 9, "zmm10" 10, "zmm11" 11,
+     "zmm12" 12, "zmm13" 13, "zmm14" 14, "zmm15" 15, "zmm16" 16, "zmm17" 17, "zmm18" 18, "zmm19" 19, "zmm20" 20, "zmm21" 21, "zmm22" 22, "zmm23" 23,
+     "zmm24" 24, "zmm25" 25, "zmm26" 26, "zmm27" 27]
+);
