@@ -639,3 +639,79 @@ fn nchw_input_lands_in_the_padded_maps() {
         assert!(b.values() == Bf16Map::from_f32(&p).values(), "{name}: bf16 map differs from rounding the f32 one");
     }
 }
+
+/// The f32 banded unit (direct kernel) gives the two passes' maps bit for bit: the same
+/// shapes as the bf16 test, plus rows of each unit width.
+#[test]
+fn smoothed_f32_unit_equals_conv_then_depthwise() {
+    let cases = [
+        Case { batch: 1, cin: 16, cout: 64, h: 40, w: 200, k: 3, stride: 1, pad: 1 },
+        Case { batch: 3, cin: 32, cout: 32, h: 9, w: 5, k: 3, stride: 1, pad: 1 },
+        Case { batch: 2, cin: 3, cout: 16, h: 37, w: 21, k: 3, stride: 1, pad: 1 },
+        Case { batch: 2, cin: 32, cout: 64, h: 35, w: 41, k: 3, stride: 2, pad: 1 },
+        Case { batch: 1, cin: 32, cout: 48, h: 34, w: 30, k: 1, stride: 2, pad: 0 },
+        Case { batch: 2, cin: 16, cout: 32, h: 30, w: 56, k: 3, stride: 2, pad: 1 },
+        Case { batch: 1, cin: 16, cout: 32, h: 24, w: 32, k: 3, stride: 2, pad: 1 },
+    ];
+    for c in cases {
+        let name = format!("{c:?}");
+        let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), 1).unwrap();
+        let conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), None, c.stride, c.pad).unwrap();
+        let dw = DepthwiseWeights::from_kernel(&rand(&[c.cout, 1, 3, 3]), &rand(&[c.cout])).unwrap();
+        if !conv.is_direct() {
+            let e = conv_smoothed::forward_smoothed(&conv, &dw, &x, Epilogue::default(), 1, Bf16Outputs::F32).err().expect("no direct kernel").to_string();
+            assert!(e.contains("direct"), "{name}: {e}");
+            continue;
+        }
+        let (oh, ow) = conv.out_size(c.h, c.w).unwrap();
+        let res = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cout, oh, ow]), 1).unwrap();
+        for ep in [Epilogue { residual: Some(Residual::F32(&res)), relu: true }, Epilogue::default()] {
+            let y = conv.forward(&x, Epilogue::default(), 1).unwrap();
+            let (want, want16) = dw.forward_to(&y, ep, 1, Bf16Outputs::Both).unwrap();
+            let (want, want16) = (want.unwrap(), want16.unwrap());
+            for outputs in [Bf16Outputs::Both, Bf16Outputs::F32, Bf16Outputs::Bf16] {
+                let (got, got16) = conv_smoothed::forward_smoothed(&conv, &dw, &x, ep, 1, outputs).unwrap();
+                assert_eq!((got.is_some(), got16.is_some()), (outputs != Bf16Outputs::Bf16, outputs != Bf16Outputs::F32), "{name}");
+                if let Some(got) = got {
+                    assert!(got.data == want.data, "{name} {outputs:?}: f32 map differs");
+                }
+                if let Some(got16) = got16 {
+                    assert!(got16.values() == want16.values(), "{name} {outputs:?}: bf16 map differs");
+                }
+            }
+        }
+    }
+}
+
+/// The f32 banded stem (direct kernel) gives the conv-then-pool maps bit for bit.
+#[test]
+fn pooled_f32_stem_equals_conv_then_max_pool() {
+    let cases = [
+        Case { batch: 1, cin: 3, cout: 64, h: 100, w: 640, k: 7, stride: 2, pad: 3 },
+        Case { batch: 3, cin: 3, cout: 16, h: 37, w: 29, k: 7, stride: 2, pad: 3 },
+        Case { batch: 2, cin: 3, cout: 32, h: 21, w: 34, k: 7, stride: 2, pad: 3 },
+        Case { batch: 1, cin: 16, cout: 32, h: 23, w: 19, k: 3, stride: 1, pad: 1 },
+    ];
+    for c in cases {
+        let name = format!("{c:?}");
+        let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), c.pad).unwrap();
+        let conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), Some(&rand(&[c.cout])), c.stride, c.pad).unwrap();
+        let ep = Epilogue { residual: None, relu: true };
+        if !conv.is_direct() {
+            assert!(conv_pooled::forward_pooled(&conv, &x, ep, 1, Bf16Outputs::F32).is_err(), "{name}: no direct kernel");
+            continue;
+        }
+        let y = conv.forward(&x, ep, 1).unwrap();
+        let (want, want16) = pool::max_pool_3x3_s2_and_round(&y, 1).unwrap();
+        for outputs in [Bf16Outputs::F32, Bf16Outputs::Bf16, Bf16Outputs::Both] {
+            let (got, got16) = conv_pooled::forward_pooled(&conv, &x, ep, 1, outputs).unwrap();
+            assert_eq!((got.is_some(), got16.is_some()), (outputs != Bf16Outputs::Bf16, outputs != Bf16Outputs::F32), "{name}: {outputs:?}");
+            if let Some(got) = got {
+                assert!(got.data == want.data, "{name}: f32 map differs");
+            }
+            if let Some(got16) = got16 {
+                assert!(got16.values() == want16.values(), "{name}: {outputs:?}: bf16 map differs");
+            }
+        }
+    }
+}

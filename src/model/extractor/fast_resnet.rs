@@ -43,6 +43,12 @@ impl FastUnit {
                 let (f32, bf16) = conv_smoothed::forward_bf16_smoothed(&self.conv, dw, xb, ep, out_pad, Bf16Outputs::new(want.f32, want.bf16))?;
                 Ok(Act { f32, bf16 })
             }
+            // f32 on the direct kernel, where the map is large: in row bands as well
+            // (`conv_smoothed`, the same values).
+            (Some(dw), None) if conv_smoothed::f32_bands_pay(&self.conv, x.f32()?) => {
+                let (f32, bf16) = conv_smoothed::forward_smoothed(&self.conv, dw, x.f32()?, ep, out_pad, Bf16Outputs::new(want.f32, want.bf16))?;
+                Ok(Act { f32, bf16 })
+            }
             (Some(dw), None) => {
                 let y = self.conv.forward(x.f32()?, Epilogue::default(), 1)?;
                 let (f32, bf16) = dw.forward_to(&y, ep, out_pad, Bf16Outputs::new(want.f32, want.bf16))?;
@@ -263,6 +269,11 @@ impl FastResNet18 {
             Stem::ImageNet if self.stem.cbs.is_none() && x.bf16.is_some() && self.stem.conv.has_bf16() => {
                 let xb = x.bf16.as_ref().expect("checked just above");
                 let (f32, bf16) = conv_pooled::forward_bf16_pooled(&self.stem.conv, xb, stem_ep, 1, Bf16Outputs::new(first_wants.f32, first_wants.bf16))?;
+                Act { f32, bf16 }
+            }
+            // f32 on the direct kernel: the same bands (`conv_pooled::forward_pooled`).
+            Stem::ImageNet if self.stem.cbs.is_none() && x.bf16.is_none() && self.stem.conv.is_direct() => {
+                let (f32, bf16) = conv_pooled::forward_pooled(&self.stem.conv, x.f32()?, stem_ep, 1, Bf16Outputs::new(first_wants.f32, first_wants.bf16))?;
                 Act { f32, bf16 }
             }
             Stem::ImageNet => {

@@ -343,9 +343,7 @@ impl ConvWeights {
 
     /// Output rows `rows` of image `b` of the border-1 output map `plan` was made for (`(oh, ow)`
     /// interior pixels), through the plan's segments that cover them, into `scratch`: a window
-    /// of that map's padded rows from padded row `top` on (it may start above the image: the
-    /// banded passes keep slack rows, since a segment may write up to 15 pixels either side of
-    /// the rows it was chosen for). Panics if a chosen segment would write outside the window.
+    /// of that map's padded rows from padded row `top` on (`SegmentPlan::rows_in_window`).
     ///
     /// # Safety
     /// `tiles` are this conv's (`bf16_tiles`), and `plan` was made for this conv and `xb`.
@@ -362,28 +360,13 @@ impl ConvWeights {
         top: isize,
         scratch: &mut [f32],
     ) {
-        if rows.is_empty() {
+        let (segs, base) = plan.rows_in_window(self.cout, b, rows, (oh, ow), top, scratch.len());
+        if segs.is_empty() {
             return;
-        }
-        let cout = self.cout;
-        let (owp1, row_len) = (ow + 2, (ow + 2) * cout);
-        let image = b * (oh + 2) * row_len;
-        // Flat offsets of the first and one past the last interior pixel of those rows.
-        let start = image + ((rows.start + 1) * owp1 + 1) * cout;
-        let end = image + (rows.end * owp1 + 1 + ow) * cout;
-        let span = plan.rows * cout;
-        let segs = &plan.segments[plan.segments.partition_point(|s| s.o + span <= start)..plan.segments.partition_point(|s| s.o < end)];
-        let base = image as isize + top * row_len as isize;
-        // Segments are in output order, so the first and the last bound all of them.
-        if let (Some(f), Some(l)) = (segs.first(), segs.last()) {
-            assert!(
-                f.o as isize >= base && (l.o + span) as isize <= base + scratch.len() as isize,
-                "bf16 conv: rows {rows:?} need more of the map than the scratch window holds"
-            );
         }
         let window = SendPtr(scratch.as_mut_ptr().wrapping_offset(-base));
         // SAFETY: the caller's conditions, and every chosen segment writes inside `scratch`
-        // (asserted), which this call holds exclusively.
+        // (`rows_in_window` asserts it), which this call holds exclusively.
         unsafe { self.run_segments(tiles, xb, ep, plan.rows, segs, 0..self.cout / N_TILE, Some(window), None) };
     }
 

@@ -121,11 +121,7 @@ impl ConvWeights {
         let cout = self.cout;
         let mut out = PaddedNhwc::unfilled(x.batch, oh, ow, cout, out_pad);
         let dst = SendPtr(out.ptr());
-        let geometry = (x.batch, x.hp(), x.wp(), x.pad);
-        let mut plan = SegmentPlan::with_rows(self, geometry, (oh, ow, out_pad), UNIT_PIXELS[1]);
-        if !plan.flat && unit_pixels(ow) != UNIT_PIXELS[1] {
-            plan = SegmentPlan::with_rows(self, geometry, (oh, ow, out_pad), UNIT_PIXELS[0]);
-        }
+        let plan = self.direct_plan(x, (oh, ow, out_pad));
         let threads = rayon::current_num_threads().max(1);
         let n_tiles = cout / N_TILE;
         let job = Job { conv: self, panels, x, residual, relu, rows: plan.rows, dst };
@@ -147,6 +143,47 @@ impl ConvWeights {
             out.zero_border();
         }
         out
+    }
+}
+
+impl ConvWeights {
+    /// The direct kernel's panels, or an error saying why this conv has none.
+    pub(super) fn direct_panels(&self) -> candle_core::Result<&F32Panels> {
+        self.direct.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg("direct f32 conv: no panels (no AVX-512, output channels not a multiple of 16, or bf16 enabled)".into())
+        })
+    }
+
+    /// The direct kernel's segment plan for input `x` and an output of `(oh, ow)` pixels and
+    /// border `out_pad`: 14-pixel units, or 12 where a row plan's rows take fewer in 12s.
+    pub(super) fn direct_plan(&self, x: &PaddedNhwc, (oh, ow, out_pad): (usize, usize, usize)) -> SegmentPlan {
+        let geometry = (x.batch, x.hp(), x.wp(), x.pad);
+        let plan = SegmentPlan::with_rows(self, geometry, (oh, ow, out_pad), UNIT_PIXELS[1]);
+        if plan.flat || unit_pixels(ow) == UNIT_PIXELS[1] {
+            return plan;
+        }
+        SegmentPlan::with_rows(self, geometry, (oh, ow, out_pad), UNIT_PIXELS[0])
+    }
+
+    /// Output rows `rows` of image `b` of the border-1 output map `plan` was made for (`(oh,
+    /// ow)` interior pixels), `act(conv(x) + bias)`, into `scratch`: a window of that map's
+    /// padded rows from padded row `top` on (`SegmentPlan::rows_in_window`), on this thread.
+    /// The direct kernel's counterpart of the bf16 `run_rows_into`, for the banded passes.
+    ///
+    /// # Safety
+    /// `panels` are this conv's (`direct_panels`), and `plan` was made for this conv and `x`
+    /// (`direct_plan`, output border 1).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn direct_rows_into(&self, panels: &F32Panels, x: &PaddedNhwc, relu: bool, plan: &SegmentPlan, b: usize, rows: std::ops::Range<usize>, (oh, ow): (usize, usize), top: isize, scratch: &mut [f32]) {
+        let (segs, base) = plan.rows_in_window(self.cout, b, rows, (oh, ow), top, scratch.len());
+        if segs.is_empty() {
+            return;
+        }
+        let dst = SendPtr(scratch.as_mut_ptr().wrapping_offset(-base));
+        let job = Job { conv: self, panels, x, residual: None, relu, rows: plan.rows, dst };
+        // SAFETY: the caller's conditions; every chosen segment writes inside `scratch`
+        // (`rows_in_window` asserts it), which this call holds exclusively.
+        unsafe { job.run(segs, 0..self.cout / N_TILE) };
     }
 }
 

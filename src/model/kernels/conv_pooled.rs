@@ -1,5 +1,5 @@
-//! The ImageNet stem in bf16 — 7×7/2 conv + bias + ReLU → 3×3/2 max-pool — in row bands, so
-//! the stem's f32 map never leaves the cache.
+//! The ImageNet stem — 7×7/2 conv + bias + ReLU → 3×3/2 max-pool — in row bands, so the
+//! stem's f32 map never leaves the cache: in bf16 (the AMX conv) and in f32 (the direct kernel).
 //!
 //! Why: done as two passes, the stem writes its whole f32 map (at 640×512 paper widths 320 ×
 //! 256 × 64 values, 21 MB) and the max-pool reads it back, for a map nothing else reads. Here
@@ -45,8 +45,37 @@ pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_p
     // zero padding: post-ReLU values are ≥ 0). Its segments' output offsets are in that layout;
     // the scratch holds a window of its rows.
     let (oh, ow) = conv.check_output(batch, h, w, c, pad, ep, 1)?;
-    let cout = conv.cout;
     let plan = SegmentPlan::new(conv, xb, (oh, ow, 1));
+    banded(conv, (batch, oh, ow), out_pad, outputs, &|b, rows, top, scratch| {
+        // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
+        unsafe { conv.run_rows_into(tiles, xb, ep, &plan, b, rows, (oh, ow), top, scratch) }
+    })
+}
+
+/// [`forward_bf16_pooled`] in f32, on the direct kernel: the same values as `conv.forward`
+/// (border 1) followed by `pool::max_pool_3x3_s2[_and_round]`. The conv must run on the direct
+/// kernel (`ConvWeights::is_direct`).
+pub fn forward_pooled(conv: &ConvWeights, x: &PaddedNhwc, ep: Epilogue, out_pad: usize, outputs: Bf16Outputs) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+    if ep.residual.is_some() {
+        candle_core::bail!("pooled conv: the stem takes no residual");
+    }
+    let panels = conv.direct_panels()?;
+    let (oh, ow) = conv.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, 1)?;
+    let plan = conv.direct_plan(x, (oh, ow, 1));
+    banded(conv, (x.batch, oh, ow), out_pad, outputs, &|b, rows, top, scratch| {
+        // SAFETY: `panels` are this conv's and `plan` was made for it and `x`.
+        unsafe { conv.direct_rows_into(panels, x, ep.relu, &plan, b, rows, (oh, ow), top, scratch) }
+    })
+}
+
+/// `conv_rows(b, rows, top, scratch)`: the stem's output rows `rows` of image `b` into a
+/// window of its border-1 map from padded row `top` on.
+type ConvRows<'a> = dyn Fn(usize, std::ops::Range<usize>, isize, &mut [f32]) + Sync + 'a;
+
+/// The bands of both precisions: the stem's rows from `conv_rows`, pooled into the maps
+/// `outputs` names.
+fn banded(conv: &ConvWeights, (batch, oh, ow): (usize, usize, usize), out_pad: usize, outputs: Bf16Outputs, conv_rows: &ConvRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+    let cout = conv.cout;
     let owp1 = ow + 2;
     let row_len = owp1 * cout;
     let (ph, pw) = ((oh - 1) / 2 + 1, (ow - 1) / 2 + 1);
@@ -75,8 +104,7 @@ pub fn forward_bf16_pooled(conv: &ConvWeights, xb: &Bf16Map, ep: Epilogue, out_p
                 let top = (2 * y0) as isize - margin as isize;
                 let first = if y0 == s0 { (2 * y0).saturating_sub(1) } else { 2 * y0 };
                 let last = (2 * y1).min(oh);
-                // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
-                unsafe { conv.run_rows_into(tiles, xb, ep, &plan, b, first..last, (oh, ow), top, scratch) };
+                conv_rows(b, first..last, top, scratch);
                 // The pool reads the border as zero padding: the side columns and the rows above
                 // and below the image.
                 zero_window_padding(scratch, (oh, ow, cout), margin, 2 * y0, 2 * (y1 - y0) + 1);

@@ -1,5 +1,6 @@
-//! The paper crop variant's unit in bf16 — conv → CBS depthwise → bias, residual, ReLU — in
-//! row bands, so the conv's f32 output never leaves the cache.
+//! The paper crop variant's unit — conv → CBS depthwise → bias, residual, ReLU — in row bands,
+//! so the conv's f32 output never leaves the cache: in bf16 (the AMX conv) and in f32 (the
+//! direct kernel).
 //!
 //! Why: done as two passes, the conv writes its whole f32 map (6 × 226² × 64 values, 78 MB, at
 //! layer 1 with six crops) and the depthwise reads it back: two trips through DRAM for a map
@@ -11,7 +12,7 @@
 //!
 //! Every value is computed as the two passes compute it (the same tiles per pixel, the same
 //! depthwise arithmetic), so the answers are bit-identical (`tests/fast_kernels.rs`). Six crops in
-//! bf16: 10–25 % faster than the two passes (docs/PERFORMANCE.md, log entry 29).
+//! bf16: 10–25 % faster than the two passes (docs/PERFORMANCE.md, log entry 29); f32: log entry 60.
 
 use candle_core::{bail, Result};
 use rayon::prelude::*;
@@ -19,10 +20,10 @@ use rayon::prelude::*;
 use super::buffers::with_scratch;
 use super::conv::{ConvWeights, SendPtr};
 use super::conv_bf16::{strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs};
+use super::nhwc::PaddedNhwc;
 use super::segments::SegmentPlan;
 use super::depthwise::DepthwiseWeights;
 use super::epilogue::Epilogue;
-use super::nhwc::PaddedNhwc;
 
 /// Scratch per task: the band's conv rows, kept well inside a core's 2 MB L2 beside the input
 /// rows and weights the conv streams.
@@ -37,6 +38,45 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
     let tiles = conv.bf16_tiles()?;
     let (batch, h, w, c, pad) = xb.geometry();
     let (oh, ow) = conv.check_output(batch, h, w, c, pad, Epilogue::default(), 1)?;
+    let plan = SegmentPlan::new(conv, xb, (oh, ow, 1));
+    banded(conv, dw, (batch, oh, ow), ep, out_pad, outputs, &|b, rows, top, scratch| {
+        // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
+        unsafe { conv.run_rows_into(tiles, xb, Epilogue::default(), &plan, b, rows, (oh, ow), top, scratch) }
+    })
+}
+
+/// Whether [`forward_smoothed`] beats the two passes for `conv` on `x`: only where the conv's
+/// f32 map is too large for the caches to keep between the passes (≥ 32 MB) and its weights
+/// small enough to stay in L2 while every band re-runs them (≤ 1 MB). In f32 the conv, not the
+/// memory traffic, dominates (log entry 60: six crops' layer 1 −3 %, layer 2 −1 %; one crop's
+/// layer 1 +4 %, the 512-channel layer of six crops +6 %).
+pub fn f32_bands_pay(conv: &ConvWeights, x: &PaddedNhwc) -> bool {
+    let Ok((oh, ow)) = conv.out_size(x.h, x.w) else { return false };
+    let map_bytes = x.batch * (oh + 2) * (ow + 2) * conv.cout * 4;
+    let weight_bytes = conv.k * conv.k * conv.cin * conv.cout * 4;
+    conv.is_direct() && map_bytes >= 32 << 20 && weight_bytes <= 1 << 20
+}
+
+/// [`forward_bf16_smoothed`] in f32, on the direct kernel: the same values as `conv.forward`
+/// (no epilogue, border 1) followed by `dw.forward_to`. The conv must run on the direct kernel
+/// (`ConvWeights::is_direct`).
+pub fn forward_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, x: &PaddedNhwc, ep: Epilogue, out_pad: usize, outputs: Bf16Outputs) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+    let panels = conv.direct_panels()?;
+    let (oh, ow) = conv.check_output(x.batch, x.h, x.w, x.c, x.pad, Epilogue::default(), 1)?;
+    let plan = conv.direct_plan(x, (oh, ow, 1));
+    banded(conv, dw, (x.batch, oh, ow), ep, out_pad, outputs, &|b, rows, top, scratch| {
+        // SAFETY: `panels` are this conv's and `plan` was made for it and `x`.
+        unsafe { conv.direct_rows_into(panels, x, false, &plan, b, rows, (oh, ow), top, scratch) }
+    })
+}
+
+/// `conv_rows(b, rows, top, scratch)`: the conv's output rows `rows` of image `b`, unsmoothed,
+/// into a window of its border-1 map from padded row `top` on.
+type ConvRows<'a> = dyn Fn(usize, std::ops::Range<usize>, isize, &mut [f32]) + Sync + 'a;
+
+/// The bands of both precisions: the conv's rows from `conv_rows`, the depthwise and the
+/// epilogue on them, into the maps `outputs` names.
+fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, usize, usize), ep: Epilogue, out_pad: usize, outputs: Bf16Outputs, conv_rows: &ConvRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
     let cout = conv.cout;
     if dw.c != cout {
         bail!("smoothed conv: the depthwise kernel has {} channels, the conv {cout}", dw.c);
@@ -48,7 +88,6 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
     }
     // The conv's (unsmoothed) map as the two-pass path lays it out: border 1. Its segments'
     // output offsets are in that layout; the scratch holds a window of its rows.
-    let plan = SegmentPlan::new(conv, xb, (oh, ow, 1));
     let owp1 = ow + 2;
     let row_len = owp1 * cout;
     // A segment covers at most 16 flat positions, so one chosen for a row range writes at
@@ -74,8 +113,7 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
                 let top = y0 as isize - margin as isize;
                 let first = if y0 == s0 { y0.saturating_sub(1) } else { y0 + 1 };
                 let last = (y1 + 1).min(oh);
-                // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
-                unsafe { conv.run_rows_into(tiles, xb, Epilogue::default(), &plan, b, first..last, (oh, ow), top, scratch) };
+                conv_rows(b, first..last, top, scratch);
                 // The depthwise reads the border as zero padding: the side columns (the flat plan
                 // writes junk there) and the rows above and below the image.
                 zero_window_padding(scratch, (oh, ow, cout), margin, y0, y1 - y0 + 2);

@@ -102,6 +102,34 @@ impl SegmentPlan {
         }
     }
 
+    /// The segments that cover output rows `rows` of image `b` of the border-1 map this plan
+    /// was made for (`cout` channels, `(oh, ow)` interior pixels), and the offset in that map
+    /// of a window of `window_len` values that starts at its padded row `top` (it may start
+    /// above the image: the banded passes keep slack rows, since a segment may write up to
+    /// `rows − 1` pixels either side of the rows it was chosen for). Panics if a chosen segment
+    /// would write outside the window.
+    pub(super) fn rows_in_window(&self, cout: usize, b: usize, rows: std::ops::Range<usize>, (oh, ow): (usize, usize), top: isize, window_len: usize) -> (&[Segment], isize) {
+        let (owp1, row_len) = (ow + 2, (ow + 2) * cout);
+        let image = b * (oh + 2) * row_len;
+        let base = image as isize + top * row_len as isize;
+        if rows.is_empty() {
+            return (&[], base);
+        }
+        // Flat offsets of the first and one past the last interior pixel of those rows.
+        let start = image + ((rows.start + 1) * owp1 + 1) * cout;
+        let end = image + (rows.end * owp1 + 1 + ow) * cout;
+        let span = self.rows * cout;
+        let segs = &self.segments[self.segments.partition_point(|s| s.o + span <= start)..self.segments.partition_point(|s| s.o < end)];
+        // Segments are in output order, so the first and the last bound all of them.
+        if let (Some(f), Some(l)) = (segs.first(), segs.last()) {
+            assert!(
+                f.o as isize >= base && (l.o + span) as isize <= base + window_len as isize,
+                "conv: rows {rows:?} need more of the map than the scratch window holds"
+            );
+        }
+        (segs, base)
+    }
+
     /// About `n` tasks of consecutive segments (an even number each, so pairs stay within a
     /// task), never separating a tied segment from the one before it.
     pub(super) fn tasks(&self, n: usize) -> Vec<&[Segment]> {
