@@ -446,6 +446,36 @@ fn bf16_conv_without_epilogue_stores_what_the_epilogue_would() {
     }
 }
 
+/// A banded pass's maps against the two passes': present exactly as `outputs` asks, and equal
+/// to `want` / `want16` bit for bit.
+fn check_banded_maps(name: &str, outputs: Bf16Outputs, (got, got16): (Option<PaddedNhwc>, Option<Bf16Map>), want: &PaddedNhwc, want16: &Bf16Map) {
+    assert_eq!((got.is_some(), got16.is_some()), (outputs != Bf16Outputs::Bf16, outputs != Bf16Outputs::F32), "{name}: {outputs:?}");
+    if let Some(got) = got {
+        assert!(got.data == want.data, "{name} {outputs:?}: f32 map differs");
+    }
+    if let Some(got16) = got16 {
+        assert!(got16.values() == want16.values(), "{name} {outputs:?}: bf16 map differs");
+    }
+}
+
+/// The shapes of the smoothed-unit tests: wide maps (several bands per strip), narrow ones
+/// (more rows of slack), the 3-channel stem, stride 2, a 1×1/2 shortcut with an odd tile count.
+const SMOOTHED_CASES: [Case; 5] = [
+    Case { batch: 1, cin: 16, cout: 64, h: 40, w: 200, k: 3, stride: 1, pad: 1 },
+    Case { batch: 3, cin: 32, cout: 32, h: 9, w: 5, k: 3, stride: 1, pad: 1 },
+    Case { batch: 2, cin: 3, cout: 16, h: 37, w: 21, k: 3, stride: 1, pad: 1 },
+    Case { batch: 2, cin: 32, cout: 64, h: 35, w: 41, k: 3, stride: 2, pad: 1 },
+    Case { batch: 1, cin: 32, cout: 48, h: 34, w: 30, k: 1, stride: 2, pad: 0 },
+];
+
+/// The shapes of the pooled-stem tests.
+const POOLED_CASES: [Case; 4] = [
+    Case { batch: 1, cin: 3, cout: 64, h: 100, w: 640, k: 7, stride: 2, pad: 3 },
+    Case { batch: 3, cin: 3, cout: 16, h: 37, w: 29, k: 7, stride: 2, pad: 3 },
+    Case { batch: 2, cin: 3, cout: 32, h: 21, w: 34, k: 7, stride: 2, pad: 3 },
+    Case { batch: 1, cin: 16, cout: 32, h: 23, w: 19, k: 3, stride: 1, pad: 1 },
+];
+
 /// The paper crop variant's bf16 unit in row bands (`conv_smoothed`) against the two passes it
 /// replaces (the bf16 conv's f32 map, then the depthwise): the same values, bit for bit, in
 /// every map asked for. Shapes: several strips and bands per image (200 wide: bands of 8 rows),
@@ -455,14 +485,7 @@ fn smoothed_bf16_unit_equals_conv_then_depthwise() {
     if !amx_or_refusal() {
         return;
     }
-    let cases = [
-        Case { batch: 1, cin: 16, cout: 64, h: 40, w: 200, k: 3, stride: 1, pad: 1 },
-        Case { batch: 3, cin: 32, cout: 32, h: 9, w: 5, k: 3, stride: 1, pad: 1 },
-        Case { batch: 2, cin: 3, cout: 16, h: 37, w: 21, k: 3, stride: 1, pad: 1 },
-        Case { batch: 2, cin: 32, cout: 64, h: 35, w: 41, k: 3, stride: 2, pad: 1 },
-        Case { batch: 1, cin: 32, cout: 48, h: 34, w: 30, k: 1, stride: 2, pad: 0 },
-    ];
-    for c in cases {
+    for c in SMOOTHED_CASES {
         let name = format!("{c:?}");
         let (xb, conv) = bf16_input_and_conv(&c, 1, false);
         let dw = DepthwiseWeights::from_kernel(&rand(&[c.cout, 1, 3, 3]), &rand(&[c.cout])).unwrap();
@@ -474,15 +497,7 @@ fn smoothed_bf16_unit_equals_conv_then_depthwise() {
             let (want, want16) = dw.forward_to(&y, ep, 1, Bf16Outputs::Both).unwrap();
             let (want, want16) = (want.unwrap(), want16.unwrap());
             for outputs in [Bf16Outputs::Both, Bf16Outputs::F32, Bf16Outputs::Bf16] {
-                let (got, got16) = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &xb, ep, 1, outputs).unwrap();
-                assert_eq!(got.is_some(), outputs != Bf16Outputs::Bf16, "{name}");
-                assert_eq!(got16.is_some(), outputs != Bf16Outputs::F32, "{name}");
-                if let Some(got) = got {
-                    assert!(got.data == want.data, "{name} {outputs:?}: f32 map differs");
-                }
-                if let Some(got16) = got16 {
-                    assert!(got16.values() == want16.values(), "{name} {outputs:?}: bf16 map differs");
-                }
+                check_banded_maps(&name, outputs, conv_smoothed::forward_bf16_smoothed(&conv, &dw, &xb, ep, 1, outputs).unwrap(), &want, &want16);
             }
         }
     }
@@ -509,27 +524,14 @@ fn pooled_bf16_stem_equals_conv_then_max_pool() {
     if !amx_or_refusal() {
         return;
     }
-    let cases = [
-        Case { batch: 1, cin: 3, cout: 64, h: 100, w: 640, k: 7, stride: 2, pad: 3 },
-        Case { batch: 3, cin: 3, cout: 16, h: 37, w: 29, k: 7, stride: 2, pad: 3 },
-        Case { batch: 2, cin: 3, cout: 32, h: 21, w: 34, k: 7, stride: 2, pad: 3 },
-        Case { batch: 1, cin: 16, cout: 32, h: 23, w: 19, k: 3, stride: 1, pad: 1 },
-    ];
-    for c in cases {
+    for c in POOLED_CASES {
         let name = format!("{c:?}");
         let (xb, conv) = bf16_input_and_conv(&c, c.pad, true);
         let ep = Epilogue { residual: None, relu: true };
         let y = conv.forward_bf16(&xb, ep, 1).unwrap();
         let (want, want16) = pool::max_pool_3x3_s2_and_round(&y, 1).unwrap();
         for outputs in [Bf16Outputs::F32, Bf16Outputs::Bf16, Bf16Outputs::Both] {
-            let (got, got16) = conv_pooled::forward_bf16_pooled(&conv, &xb, ep, 1, outputs).unwrap();
-            assert_eq!((got.is_some(), got16.is_some()), (outputs != Bf16Outputs::Bf16, outputs != Bf16Outputs::F32), "{name}: {outputs:?}");
-            if let Some(got) = got {
-                assert!(got.data == want.data, "{name}: f32 map differs");
-            }
-            if let Some(got16) = got16 {
-                assert!(got16.values() == want16.values(), "{name}: {outputs:?}: bf16 map differs");
-            }
+            check_banded_maps(&name, outputs, conv_pooled::forward_bf16_pooled(&conv, &xb, ep, 1, outputs).unwrap(), &want, &want16);
         }
     }
     let x = Bf16Map::from_f32(&PaddedNhwc::zeros(1, 8, 8, 16, 1));
@@ -644,16 +646,11 @@ fn nchw_input_lands_in_the_padded_maps() {
 /// shapes as the bf16 test, plus rows of each unit width.
 #[test]
 fn smoothed_f32_unit_equals_conv_then_depthwise() {
-    let cases = [
-        Case { batch: 1, cin: 16, cout: 64, h: 40, w: 200, k: 3, stride: 1, pad: 1 },
-        Case { batch: 3, cin: 32, cout: 32, h: 9, w: 5, k: 3, stride: 1, pad: 1 },
-        Case { batch: 2, cin: 3, cout: 16, h: 37, w: 21, k: 3, stride: 1, pad: 1 },
-        Case { batch: 2, cin: 32, cout: 64, h: 35, w: 41, k: 3, stride: 2, pad: 1 },
-        Case { batch: 1, cin: 32, cout: 48, h: 34, w: 30, k: 1, stride: 2, pad: 0 },
+    let unit_widths = [
         Case { batch: 2, cin: 16, cout: 32, h: 30, w: 56, k: 3, stride: 2, pad: 1 },
         Case { batch: 1, cin: 16, cout: 32, h: 24, w: 32, k: 3, stride: 2, pad: 1 },
     ];
-    for c in cases {
+    for c in SMOOTHED_CASES.into_iter().chain(unit_widths) {
         let name = format!("{c:?}");
         let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), 1).unwrap();
         let conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), None, c.stride, c.pad).unwrap();
@@ -670,14 +667,7 @@ fn smoothed_f32_unit_equals_conv_then_depthwise() {
             let (want, want16) = dw.forward_to(&y, ep, 1, Bf16Outputs::Both).unwrap();
             let (want, want16) = (want.unwrap(), want16.unwrap());
             for outputs in [Bf16Outputs::Both, Bf16Outputs::F32, Bf16Outputs::Bf16] {
-                let (got, got16) = conv_smoothed::forward_smoothed(&conv, &dw, &x, ep, 1, outputs).unwrap();
-                assert_eq!((got.is_some(), got16.is_some()), (outputs != Bf16Outputs::Bf16, outputs != Bf16Outputs::F32), "{name}");
-                if let Some(got) = got {
-                    assert!(got.data == want.data, "{name} {outputs:?}: f32 map differs");
-                }
-                if let Some(got16) = got16 {
-                    assert!(got16.values() == want16.values(), "{name} {outputs:?}: bf16 map differs");
-                }
+                check_banded_maps(&name, outputs, conv_smoothed::forward_smoothed(&conv, &dw, &x, ep, 1, outputs).unwrap(), &want, &want16);
             }
         }
     }
@@ -686,13 +676,7 @@ fn smoothed_f32_unit_equals_conv_then_depthwise() {
 /// The f32 banded stem (direct kernel) gives the conv-then-pool maps bit for bit.
 #[test]
 fn pooled_f32_stem_equals_conv_then_max_pool() {
-    let cases = [
-        Case { batch: 1, cin: 3, cout: 64, h: 100, w: 640, k: 7, stride: 2, pad: 3 },
-        Case { batch: 3, cin: 3, cout: 16, h: 37, w: 29, k: 7, stride: 2, pad: 3 },
-        Case { batch: 2, cin: 3, cout: 32, h: 21, w: 34, k: 7, stride: 2, pad: 3 },
-        Case { batch: 1, cin: 16, cout: 32, h: 23, w: 19, k: 3, stride: 1, pad: 1 },
-    ];
-    for c in cases {
+    for c in POOLED_CASES {
         let name = format!("{c:?}");
         let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), c.pad).unwrap();
         let conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), Some(&rand(&[c.cout])), c.stride, c.pad).unwrap();
@@ -704,14 +688,7 @@ fn pooled_f32_stem_equals_conv_then_max_pool() {
         let y = conv.forward(&x, ep, 1).unwrap();
         let (want, want16) = pool::max_pool_3x3_s2_and_round(&y, 1).unwrap();
         for outputs in [Bf16Outputs::F32, Bf16Outputs::Bf16, Bf16Outputs::Both] {
-            let (got, got16) = conv_pooled::forward_pooled(&conv, &x, ep, 1, outputs).unwrap();
-            assert_eq!((got.is_some(), got16.is_some()), (outputs != Bf16Outputs::Bf16, outputs != Bf16Outputs::F32), "{name}: {outputs:?}");
-            if let Some(got) = got {
-                assert!(got.data == want.data, "{name}: f32 map differs");
-            }
-            if let Some(got16) = got16 {
-                assert!(got16.values() == want16.values(), "{name}: {outputs:?}: bf16 map differs");
-            }
+            check_banded_maps(&name, outputs, conv_pooled::forward_pooled(&conv, &x, ep, 1, outputs).unwrap(), &want, &want16);
         }
     }
 }
