@@ -56,8 +56,9 @@ pub struct ModelBenchOptions {
 }
 
 /// Per-stage order statistics (ms). `crop_resize` is the model's `preprocess` (crops + resize
-/// to 224² for `crop`, the whole-frame resize for `frame`); `heads` = caption encoder + beam
-/// search + graph of the same iteration; `model_total` includes validation; `total` is one
+/// to 224² for `crop`, the whole-frame resize for `frame`); `heads` = caption encoder, then the
+/// beam search and the graph, which run side by side (the longer of the two), of the same
+/// iteration; `model_total` includes validation; `total` is one
 /// iteration end to end (decode → serialised JSON). `extractor_alone`: the extractor on the
 /// same input again and again after those iterations, nothing in between — how the peers of
 /// `bench/compare.sh` are timed; in the pipeline the heads run between two frames and evict
@@ -285,7 +286,8 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
             ("caption_encoder", enc),
             ("beam_search", beam),
             ("graph", graph),
-            ("heads", enc + beam + graph),
+            // The graph runs beside the search (`MtlModel::forward_batch`): wall time.
+            ("heads", enc + beam.max(graph)),
             ("serialise", serialise),
             ("model_total", stage(&report, "model_total")?),
             ("total", total),

@@ -181,9 +181,18 @@ impl MtlModel {
     fn forward_batch_here(&self, frames: &[FrameRef<'_>]) -> Vec<Result<FrameOutput, ModelError>> {
         let encoded: Vec<Result<EncodedFrame, ModelError>> = frames.iter().map(|f| self.encode_frame(f)).collect();
         let ready: Vec<&EncodedFrame> = encoded.iter().filter_map(|e| e.as_ref().ok()).collect();
-        let t = Instant::now();
-        let searched = if ready.is_empty() { Ok(vec![]) } else { self.search(&ready) };
-        let search_ms = ms(t);
+        // The graph head needs only the extractor's features, so it runs on the pool's other
+        // thread while this one searches: at the default widths the search keeps one core busy
+        // and leaves the other idle. (At the paper widths the search's helper thread, `team`,
+        // joins it once the graphs are done; it never waits for it.) Same answers either way.
+        let ((searched, search_ms), mut graphs) = rayon::join(
+            || {
+                let t = Instant::now();
+                (if ready.is_empty() { Ok(vec![]) } else { self.search(&ready) }, ms(t))
+            },
+            || encoded.iter().map(|e| e.as_ref().ok().map(|e| self.graph_logits(e))).collect::<Vec<_>>(),
+        );
+        graphs.reverse();
         // A failed joint search is retried frame by frame, so each frame gets its own answer.
         let mut tokens: Vec<Result<Vec<u32>, ModelError>> = match searched {
             Ok(all) => all.into_iter().map(Ok).collect(),
@@ -193,9 +202,11 @@ impl MtlModel {
         encoded
             .into_iter()
             .map(|e| {
+                let graph = graphs.pop().expect("one graph slot per frame");
                 let e = e?;
                 let tokens = tokens.pop().expect("one search result per encoded frame")?;
-                self.finish_frame(e, tokens, search_ms)
+                let graph = graph.expect("a graph for every encoded frame")?;
+                Ok(self.finish_frame(e, tokens, search_ms, graph))
             })
             .collect()
     }
@@ -250,26 +261,30 @@ impl MtlModel {
         Ok(beams.into_iter().map(|b| b.0).collect())
     }
 
-    /// The graph head and the caption text of one frame, after its beam search.
-    fn finish_frame(&self, e: EncodedFrame, tokens: Vec<u32>, search_ms: f64) -> Result<FrameOutput, ModelError> {
-        let EncodedFrame { feats, bxs, classes, wh, mut timings, .. } = e;
-        let caption = tokens_to_caption(&tokens, &self.config.vocab, self.config.eos_idx());
-        timings.insert("beam_search".into(), search_ms);
-
+    /// The graph head of one encoded frame: its edge logits and the milliseconds it took.
+    fn graph_logits(&self, e: &EncodedFrame) -> Result<(Tensor, f64), ModelError> {
         let t = Instant::now();
-        let cls_idx: Vec<u32> = classes.iter().map(|&c| c as u32).collect();
+        let cls_idx: Vec<u32> = e.classes.iter().map(|&c| c as u32).collect();
         let words = self.word_vectors.index_select(&Tensor::new(cls_idx.as_slice(), &self.device)?, 0)?;
         let edge_logits =
-            self.graph.forward_t(&GraphInput { visual: &feats, words: &words, boxes: &bxs, classes: &classes, frame_wh: wh }, false)?;
-        timings.insert("graph".into(), ms(t));
-        Ok(FrameOutput {
+            self.graph.forward_t(&GraphInput { visual: &e.feats, words: &words, boxes: &e.bxs, classes: &e.classes, frame_wh: e.wh }, false)?;
+        Ok((edge_logits, ms(t)))
+    }
+
+    /// One frame's answer from its encoding, its beam search's tokens and its graph.
+    fn finish_frame(&self, e: EncodedFrame, tokens: Vec<u32>, search_ms: f64, (edge_logits, graph_ms): (Tensor, f64)) -> FrameOutput {
+        let EncodedFrame { bxs, classes, mut timings, .. } = e;
+        let caption = tokens_to_caption(&tokens, &self.config.vocab, self.config.eos_idx());
+        timings.insert("beam_search".into(), search_ms);
+        timings.insert("graph".into(), graph_ms);
+        FrameOutput {
             edges: readout_edges(&classes),
             edge_logits,
             tokens,
             caption,
             timings_ms: timings,
             caption_truncated: bxs.len() > self.config.caption.regions,
-        })
+        }
     }
 
     /// Validate, run and assemble the `Report` of one frame.
