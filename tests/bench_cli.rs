@@ -32,13 +32,14 @@ fn check_stages(v: &Value, iters: u64) {
         let f = |k: &str| st[k].as_f64().unwrap_or_else(|| panic!("stage {s} has no {k}: {st}"));
         assert!(f("min") >= 0.0 && f("min") <= f("p50") && f("p50") <= f("p95") && f("p95") <= f("p99") && f("p99") <= f("max"), "{s}: {st}");
     }
-    // The model's stages fit inside its total, and its total inside the iteration's.
+    // The model's stages fit inside its total (the graph runs beside the beam search, so the
+    // longer of the two counts), and its total inside the iteration's.
     let p50 = |s: &str| v["stages"][s]["p50"].as_f64().unwrap();
     if iters == 1 {
-        let parts: f64 = ["crop_resize", "extractor", "caption_encoder", "beam_search", "graph"].iter().map(|s| p50(s)).sum();
+        let heads = p50("caption_encoder") + p50("beam_search").max(p50("graph"));
+        let parts = p50("crop_resize") + p50("extractor") + heads;
         assert!(parts <= p50("model_total") + 1e-6, "{parts} > model_total {}", p50("model_total"));
         assert!(p50("model_total") + p50("decode") + p50("serialise") <= p50("total") + 1e-6);
-        let heads = p50("caption_encoder") + p50("beam_search") + p50("graph");
         assert!((p50("heads") - heads).abs() < 1e-9, "heads {} vs {heads}", p50("heads"));
     }
     assert!(v["frames_per_s"].as_f64().unwrap() > 0.0);
