@@ -157,12 +157,8 @@ impl ConvWeights {
     /// The direct kernel's segment plan for input `x` and an output of `(oh, ow)` pixels and
     /// border `out_pad`: 14-pixel units, or 12 where a row plan's rows take fewer in 12s.
     pub(super) fn direct_plan(&self, x: &PaddedNhwc, (oh, ow, out_pad): (usize, usize, usize)) -> SegmentPlan {
-        let geometry = (x.batch, x.hp(), x.wp(), x.pad);
-        let plan = SegmentPlan::with_rows(self, geometry, (oh, ow, out_pad), UNIT_PIXELS[1]);
-        if plan.flat || unit_pixels(ow) == UNIT_PIXELS[1] {
-            return plan;
-        }
-        SegmentPlan::with_rows(self, geometry, (oh, ow, out_pad), UNIT_PIXELS[0])
+        let width = if SegmentPlan::is_flat(self, x.wp(), x.pad, (ow, out_pad)) { UNIT_PIXELS[1] } else { unit_pixels(ow) };
+        SegmentPlan::with_rows(self, (x.batch, x.hp(), x.wp(), x.pad), (oh, ow, out_pad), width)
     }
 
     /// Output rows `rows` of image `b` of the border-1 output map `plan` was made for (`(oh,

@@ -39,6 +39,14 @@ macro_rules! pixel {
     };
 }
 
+/// The three pixels of base register `$base` (its own address, then one and two strides on),
+/// with accumulators `$acc`: two per pixel.
+macro_rules! pixels3 {
+    ($base:literal, $a:literal, $a0:literal, $a1:literal, $a2:literal, $a3:literal, $a4:literal, $a5:literal) => {
+        concat!(pixel!($base, "", $a, $a0, $a1), pixel!($base, " + {s}*1", $a, $a2, $a3), pixel!($base, " + {s}*2", $a, $a4, $a5))
+    };
+}
+
 /// One K step at byte offset `$w` into the weight rows and `$a` into the input runs: load the
 /// two weight rows (`zmm28`, `zmm29`), then the pixels (`b[p / 3] + (p % 3)·stride`,
 /// accumulators `2p`, `2p + 1`): 12, or with `14` two more.
@@ -47,18 +55,10 @@ macro_rules! step {
         concat!(
             "vmovaps zmm28, [{w0} + ", $w, "]\n",
             "vmovaps zmm29, [{w1} + ", $w, "]\n",
-            pixel!("b0", "", $a, "0", "1"),
-            pixel!("b0", " + {s}*1", $a, "2", "3"),
-            pixel!("b0", " + {s}*2", $a, "4", "5"),
-            pixel!("b1", "", $a, "6", "7"),
-            pixel!("b1", " + {s}*1", $a, "8", "9"),
-            pixel!("b1", " + {s}*2", $a, "10", "11"),
-            pixel!("b2", "", $a, "12", "13"),
-            pixel!("b2", " + {s}*1", $a, "14", "15"),
-            pixel!("b2", " + {s}*2", $a, "16", "17"),
-            pixel!("b3", "", $a, "18", "19"),
-            pixel!("b3", " + {s}*1", $a, "20", "21"),
-            pixel!("b3", " + {s}*2", $a, "22", "23"),
+            pixels3!("b0", $a, "0", "1", "2", "3", "4", "5"),
+            pixels3!("b1", $a, "6", "7", "8", "9", "10", "11"),
+            pixels3!("b2", $a, "12", "13", "14", "15", "16", "17"),
+            pixels3!("b3", $a, "18", "19", "20", "21", "22", "23"),
         )
     };
     (14, $w:literal, $a:literal) => {

@@ -20,7 +20,7 @@ use std::mem::MaybeUninit;
 use super::buffers::with_scratch;
 use super::conv::{ConvWeights, SendPtr};
 use super::conv_bf16::{round_to_bf16_into, strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs};
-use super::segments::SegmentPlan;
+use super::segments::{BandRows, SegmentPlan};
 use super::epilogue::Epilogue;
 use super::nhwc::PaddedNhwc;
 use super::pool::max_row;
@@ -68,13 +68,9 @@ pub fn forward_pooled(conv: &ConvWeights, x: &PaddedNhwc, ep: Epilogue, out_pad:
     })
 }
 
-/// `conv_rows(b, rows, top, scratch)`: the stem's output rows `rows` of image `b` into a
-/// window of its border-1 map from padded row `top` on.
-type ConvRows<'a> = dyn Fn(usize, std::ops::Range<usize>, isize, &mut [f32]) + Sync + 'a;
-
 /// The bands of both precisions: the stem's rows from `conv_rows`, pooled into the maps
 /// `outputs` names.
-fn banded(conv: &ConvWeights, (batch, oh, ow): (usize, usize, usize), out_pad: usize, outputs: Bf16Outputs, conv_rows: &ConvRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+fn banded(conv: &ConvWeights, (batch, oh, ow): (usize, usize, usize), out_pad: usize, outputs: Bf16Outputs, conv_rows: &BandRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
     let cout = conv.cout;
     let owp1 = ow + 2;
     let row_len = owp1 * cout;

@@ -21,7 +21,7 @@ use super::buffers::with_scratch;
 use super::conv::{ConvWeights, SendPtr};
 use super::conv_bf16::{strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs};
 use super::nhwc::PaddedNhwc;
-use super::segments::SegmentPlan;
+use super::segments::{BandRows, SegmentPlan};
 use super::depthwise::DepthwiseWeights;
 use super::epilogue::Epilogue;
 
@@ -70,13 +70,9 @@ pub fn forward_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, x: &PaddedNhw
     })
 }
 
-/// `conv_rows(b, rows, top, scratch)`: the conv's output rows `rows` of image `b`, unsmoothed,
-/// into a window of its border-1 map from padded row `top` on.
-type ConvRows<'a> = dyn Fn(usize, std::ops::Range<usize>, isize, &mut [f32]) + Sync + 'a;
-
 /// The bands of both precisions: the conv's rows from `conv_rows`, the depthwise and the
 /// epilogue on them, into the maps `outputs` names.
-fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, usize, usize), ep: Epilogue, out_pad: usize, outputs: Bf16Outputs, conv_rows: &ConvRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, usize, usize), ep: Epilogue, out_pad: usize, outputs: Bf16Outputs, conv_rows: &BandRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
     let cout = conv.cout;
     if dw.c != cout {
         bail!("smoothed conv: the depthwise kernel has {} channels, the conv {cout}", dw.c);

@@ -77,7 +77,7 @@ impl SegmentPlan {
                 segments.push(Segment { a, o, tied: i > 0 && q < first + i * rows });
             }
         };
-        let flat = s == 1 && pad == op && wp == owp;
+        let flat = Self::is_flat(conv, wp, pad, (ow, op));
         if flat {
             // Flat padded positions of image b: output q ↔ input window start q − δ.
             let delta = (op - off) * (owp + 1);
@@ -100,6 +100,13 @@ impl SegmentPlan {
             }
             Self { segments, rows, flat }
         }
+    }
+
+    /// Whether `with_rows` makes a flat plan for an input `wp` padded pixels wide with border
+    /// `pad` and an output `ow` pixels wide with border `op`: stride 1, and the two padded grids
+    /// of one width.
+    pub(super) fn is_flat(conv: &ConvWeights, wp: usize, pad: usize, (ow, op): (usize, usize)) -> bool {
+        conv.stride == 1 && pad == op && wp == ow + 2 * op
     }
 
     /// The segments that cover output rows `rows` of image `b` of the border-1 map this plan
@@ -148,6 +155,11 @@ impl SegmentPlan {
         out
     }
 }
+
+/// `rows(b, rows, top, window)`: a conv's output rows `rows` of image `b` into a window of its
+/// border-1 map from padded row `top` on — what the banded passes (`conv_smoothed`,
+/// `conv_pooled`) ask of the bf16 or the f32 kernel.
+pub(super) type BandRows<'a> = dyn Fn(usize, std::ops::Range<usize>, isize, &mut [f32]) + Sync + 'a;
 
 #[cfg(test)]
 mod tests {
