@@ -51,6 +51,8 @@ fn bench_model_on_the_tiny_frame_fixture_prints_every_figure_as_json() {
     check_stages(&v, 1);
     assert_eq!(v["bench"], "model");
     assert_eq!((v["threads"].as_u64(), v["dtype"].as_str(), v["iters"].as_u64()), (Some(1), Some("f32"), Some(1)));
+    // One worker has no core to share: never pinned.
+    assert_eq!(v["threads_pinned"], false);
     assert_eq!(v["model"]["variant"], "frame");
     assert_eq!(v["model"]["boxes"], 3);
     assert_eq!(v["model"]["input"], serde_json::json!([128, 96]));
@@ -102,6 +104,16 @@ fn bench_model_runs_the_crop_fixture_and_saves_the_extractor_io() {
     assert_eq!(t["features"].dims(), &[2, 64]);
     assert_eq!(t["boxes"].dims(), &[2, 4]);
     assert_eq!(t["frame"].dims(), &[256, 320, 3]);
+}
+
+/// Frames with restart markers (what the server decodes in strips on several threads) are a
+/// JPEG of their own in the report.
+#[test]
+fn bench_model_sends_jpeg_with_restart_markers_when_asked() {
+    let v = json_of(&bench(&["--weights", "tests/fixtures/tiny_frame/native", "--encoding", "jpeg-restart", "--no-peaks", "--json"]));
+    check_stages(&v, 1);
+    assert_eq!(v["encoding"], "jpeg-restart");
+    assert!(v["encoded_bytes"].as_u64().unwrap() > 1000);
 }
 
 #[test]

@@ -12,7 +12,6 @@ pub mod precision;
 pub mod rss;
 pub mod server;
 pub mod stats;
-pub mod threads;
 
 /// The CPU's model name (`/proc/cpuinfo`), or `unknown CPU`.
 pub fn cpu_model() -> String {

@@ -137,6 +137,8 @@ pub struct ModelBenchReport {
     pub surgscene_version: &'static str,
     pub cpu: String,
     pub threads: usize,
+    /// Whether the compute workers were pinned to cores of their own (`SURGSCENE_PIN_THREADS`).
+    pub threads_pinned: bool,
     pub dtype: BenchDtype,
     pub iters: usize,
     pub warmup: usize,
@@ -349,6 +351,7 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
         surgscene_version: env!("CARGO_PKG_VERSION"),
         cpu: super::cpu_model(),
         threads: o.threads,
+        threads_pinned: crate::model::kernels::threads::pinned(),
         dtype: o.dtype,
         iters: o.iters,
         warmup: o.warmup,
@@ -406,7 +409,7 @@ pub fn render_text(r: &ModelBenchReport) -> String {
         "surgscene bench model: {} ({} variant, {}), input {}x{}, {} boxes, frame {}x{} {:?} ({} bytes)\n",
         r.model.name, r.model.variant, r.model.weights, r.model.input[0], r.model.input[1], r.model.boxes, r.frame[0], r.frame[1], r.encoding, r.encoded_bytes
     );
-    s += &format!("cpu: {} | threads {} | dtype {:?} | {} iterations after {} warm-up\n", r.cpu, r.threads, r.dtype, r.iters, r.warmup);
+    s += &format!("cpu: {} | threads {}{} | dtype {:?} | {} iterations after {} warm-up\n", r.cpu, r.threads, if r.threads_pinned { " (pinned)" } else { "" }, r.dtype, r.iters, r.warmup);
     s += &format!("caption: {}\n\n{} (ms)\n", r.caption, format_header(16));
     for (name, st) in r.stages.rows() {
         s += &format_row(name, st, 16);

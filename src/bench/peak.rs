@@ -252,7 +252,7 @@ pub fn amx_bf16_peak(o: PeakOptions) -> Peak {
 }
 
 /// candle f32 matmul of two `n×n` matrices on the CPU (threads: candle's pool, sized by
-/// `RAYON_NUM_THREADS`/`CANDLE_NUM_THREADS`, see `bench::threads`).
+/// `RAYON_NUM_THREADS`/`CANDLE_NUM_THREADS`, see `model::kernels::threads`).
 pub fn candle_matmul_peak(o: PeakOptions) -> Peak {
     let n = o.matmul_size.max(16);
     let what = format!("candle f32 matmul {n}x{n}x{n}");

@@ -144,6 +144,8 @@ pub struct ServerBenchReport {
     pub surgscene_version: &'static str,
     pub cpu: String,
     pub threads: usize,
+    /// Whether the compute workers were pinned to cores of their own (`SURGSCENE_PIN_THREADS`).
+    pub threads_pinned: bool,
     /// `in-process` or the URL given.
     pub target: String,
     pub model: Value,
@@ -535,6 +537,7 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
             surgscene_version: env!("CARGO_PKG_VERSION"),
             cpu: super::cpu_model(),
             threads: o.threads,
+            threads_pinned: crate::model::kernels::threads::pinned(),
             target,
             model: model_info,
             frame: [o.frame.0, o.frame.1],
@@ -552,10 +555,11 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
 pub fn render_text(r: &ServerBenchReport) -> String {
     let mb = |b: Option<u64>| b.map(|v| format!("{:.1} MiB", super::rss::mib(v))).unwrap_or_else(|| "n/a".into());
     let mut s = format!(
-        "surgscene bench server: {} | {} | threads {} | frame {}x{} {:?} ({} bytes), {} boxes | RSS after start {} | sessions {}\n",
+        "surgscene bench server: {} | {} | threads {}{} | frame {}x{} {:?} ({} bytes), {} boxes | RSS after start {} | sessions {}\n",
         r.target,
         r.cpu,
         r.threads,
+        if r.threads_pinned { " (pinned)" } else { "" },
         r.frame[0],
         r.frame[1],
         r.encoding,

@@ -161,7 +161,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
-    crate::bench::threads::configure(a.threads)?;
+    crate::model::kernels::threads::configure(a.threads)?;
     if a.frames == 0 {
         anyhow::bail!("--frames 0: compare at least one frame");
     }
@@ -193,7 +193,7 @@ fn seconds(v: f64, flag: &str) -> anyhow::Result<Duration> {
 }
 
 fn model(a: ModelArgs) -> anyhow::Result<()> {
-    let threads = crate::bench::threads::configure(a.threads)?;
+    let threads = crate::model::kernels::threads::configure(a.threads)?;
     let size = a.size.as_deref().map(parse_size).transpose().map_err(|e| anyhow::anyhow!("--size: {e}"))?;
     let frame = parse_size(&a.frame).map_err(|e| anyhow::anyhow!("--frame: {e}"))?;
     let opts = ModelBenchOptions {
@@ -221,7 +221,7 @@ fn model(a: ModelArgs) -> anyhow::Result<()> {
 }
 
 fn server(a: ServerArgs) -> anyhow::Result<()> {
-    let threads = crate::bench::threads::configure(a.threads)?;
+    let threads = crate::model::kernels::threads::configure(a.threads)?;
     let opts = ServerBenchOptions {
         weights: a.weights,
         server: a.server,

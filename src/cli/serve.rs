@@ -155,6 +155,9 @@ pub fn load_model(dir: &Path, precision: PrecisionArg) -> anyhow::Result<Arc<dyn
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.to_config()?;
     init_logging(cfg.log_format);
+    // The compute pool (RAYON_NUM_THREADS, else every core; workers pinned unless
+    // SURGSCENE_PIN_THREADS=0), before the model's first tensor op.
+    crate::model::kernels::threads::configure(None)?;
     let weights = cfg.weights.clone().unwrap_or_else(default_weights_dir);
     let model = load_model(&weights, args.precision).with_context(|| format!("loading the model from {}", weights.display()))?;
     let precision = model.info().precision;

@@ -179,10 +179,20 @@ pub fn decode(img: &CheckedImage<'_>, limits: &Limits) -> Result<image::RgbImage
     dec_limits.max_image_width = Some(limits.max_image_width);
     dec_limits.max_image_height = Some(limits.max_image_height);
     dec_limits.max_alloc = Some(limits.max_image_pixels.saturating_mul(8));
-    reader.limits(dec_limits);
+    reader.limits(dec_limits.clone());
     let decoder = reader.into_decoder().map_err(undecodable)?;
     if decoder.color_type() == image::ColorType::Rgb8 && decoder.dimensions() == (img.width, img.height) {
         let mut pixels = FRAME_PIXELS.take_filled(len, 0);
+        // A JPEG with restart markers every few MCU rows: in strips on every thread, the same
+        // pixels (`jpeg_strips`). Should a strip fail, the whole decode says why.
+        if img.format == image::ImageFormat::Jpeg {
+            if let Some(layout) = super::jpeg_strips::layout(img.bytes) {
+                let strips = layout.strips_for(rayon::current_num_threads());
+                if strips > 1 && super::jpeg_strips::decode(img.bytes, &layout, strips, &dec_limits, &mut pixels).is_ok() {
+                    return Ok(rgb(pixels));
+                }
+            }
+        }
         decoder.read_image(&mut pixels).map_err(undecodable)?;
         return Ok(rgb(pixels));
     }
@@ -251,7 +261,8 @@ mod tests {
 
     /// Large enough (1.2 MB of RGB) that decoding goes through the frame pool: every format and
     /// colour type gives `image`'s own pixels, also when the recycled buffer still holds an
-    /// earlier frame's values (a decoder must overwrite them all).
+    /// earlier frame's values (a decoder must overwrite them all), and so does a JPEG decoded
+    /// in strips.
     #[test]
     fn pooled_decodes_give_the_decoders_own_pixels_for_every_layout() {
         let (w, h) = (640u32, 640u32);
@@ -277,11 +288,16 @@ mod tests {
         ppm_bytes.extend_from_slice(rgb(7).as_raw());
         let mut inputs: Vec<Vec<u8>> = cases.into_iter().map(|(img, f)| encode(img, f)).collect();
         inputs.push(ppm_bytes);
+        // Restart markers at every MCU row: decoded in strips (three threads, twelve strips).
+        let restart = crate::bench::input::encode_jpeg_restart_rows(&rgb(8), 90).unwrap();
+        assert_eq!(crate::server::jpeg_strips::layout(&restart).map(|l| l.strips_for(3)), Some(12));
+        inputs.push(restart);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
         for _round in 0..2 {
             for bytes in &inputs {
                 let want = image::load_from_memory(bytes).unwrap().into_rgb8();
                 let checked = check_image(bytes, &Limits::default()).unwrap();
-                let got = decode(&checked, &Limits::default()).unwrap();
+                let got = pool.install(|| decode(&checked, &Limits::default())).unwrap();
                 assert!(got == want, "{:?} decoded differently", checked.format);
                 // Back to the pool, as a served frame's pixels go when it is dropped.
                 FRAME_PIXELS.give(got.into_raw());

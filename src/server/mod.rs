@@ -8,6 +8,7 @@ pub mod dashboard;
 pub mod error;
 pub mod frames;
 pub mod health;
+pub mod jpeg_strips;
 pub mod limits;
 pub mod messages;
 pub mod metrics;

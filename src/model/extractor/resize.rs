@@ -5,6 +5,11 @@
 //! (which differs by one grey level at ~10 % of pixels and moves scores by ~2.5e-4).
 
 use image::RgbImage;
+use rayon::prelude::*;
+
+/// Outputs of at least this many pixels (a resized frame, not a 224×224 crop) are made in row
+/// bands on every thread: 1280×1024 → 320×256 took ≈ 0.8 ms on one (log entry 62).
+const PARALLEL_MIN_PIXELS: usize = 64 * 1024;
 
 /// Fixed-point scale of the interpolation weights (OpenCV `INTER_RESIZE_COEF_BITS` = 11).
 const COEF_SCALE: f32 = 2048.0;
@@ -70,33 +75,44 @@ pub fn resize_region(src: &[u8], stride: usize, region: [usize; 4], dst_w: usize
             o[2] = p[2] as i32 * w0 + q[2] as i32 * w1;
         }
     };
+    // Rows in bands, one per thread for a frame-sized output: each band keeps its own two row
+    // buffers, and every row's arithmetic is the same as in one pass, so the bytes are too.
+    let bands = if dst_w * dst_h >= PARALLEL_MIN_PIXELS { rayon::current_num_threads().min(dst_h) } else { 1 };
+    let band_rows = dst_h.div_ceil(bands);
+    let band = |yt: &[Tap], dst: &mut [u8]| {
+        // `upper`/`lower` hold the horizontal pass of source rows `have_upper`/`have_lower`.
+        let (mut upper, mut lower) = (vec![0i32; row_len], vec![0i32; row_len]);
+        let (mut have_upper, mut have_lower) = (usize::MAX, usize::MAX);
+        for (t, out) in yt.iter().zip(dst.chunks_exact_mut(row_len)) {
+            if have_upper != t.s0 {
+                if have_lower == t.s0 {
+                    std::mem::swap(&mut upper, &mut lower);
+                    std::mem::swap(&mut have_upper, &mut have_lower);
+                } else {
+                    horizontal(t.s0, &mut upper);
+                    have_upper = t.s0;
+                }
+            }
+            if have_lower != t.s1 {
+                if have_upper == t.s1 {
+                    lower.copy_from_slice(&upper);
+                } else {
+                    horizontal(t.s1, &mut lower);
+                }
+                have_lower = t.s1;
+            }
+            let (b0, b1) = (t.w0, t.w1);
+            for ((o, &a), &b) in out.iter_mut().zip(&upper).zip(&lower) {
+                let v = ((b0 * (a >> 4)) >> 16) + ((b1 * (b >> 4)) >> 16) + 2;
+                *o = (v >> 2).clamp(0, 255) as u8;
+            }
+        }
+    };
     let mut dst = vec![0u8; row_len * dst_h];
-    // `upper`/`lower` hold the horizontal pass of source rows `have_upper`/`have_lower`.
-    let (mut upper, mut lower) = (vec![0i32; row_len], vec![0i32; row_len]);
-    let (mut have_upper, mut have_lower) = (usize::MAX, usize::MAX);
-    for (t, out) in yt.iter().zip(dst.chunks_exact_mut(row_len)) {
-        if have_upper != t.s0 {
-            if have_lower == t.s0 {
-                std::mem::swap(&mut upper, &mut lower);
-                std::mem::swap(&mut have_upper, &mut have_lower);
-            } else {
-                horizontal(t.s0, &mut upper);
-                have_upper = t.s0;
-            }
-        }
-        if have_lower != t.s1 {
-            if have_upper == t.s1 {
-                lower.copy_from_slice(&upper);
-            } else {
-                horizontal(t.s1, &mut lower);
-            }
-            have_lower = t.s1;
-        }
-        let (b0, b1) = (t.w0, t.w1);
-        for ((o, &a), &b) in out.iter_mut().zip(&upper).zip(&lower) {
-            let v = ((b0 * (a >> 4)) >> 16) + ((b1 * (b >> 4)) >> 16) + 2;
-            *o = (v >> 2).clamp(0, 255) as u8;
-        }
+    if bands > 1 {
+        dst.par_chunks_mut(band_rows * row_len).zip(yt.par_chunks(band_rows)).for_each(|(d, t)| band(t, d));
+    } else {
+        band(&yt, &mut dst);
     }
     dst
 }
@@ -147,6 +163,18 @@ mod tests {
         }
         let full = resize_linear_u8(&src, sw, sh, 30, 20);
         assert_eq!(full, by_the_formula(&src, sw, [0, 0, sw, sh], 30, 20));
+    }
+
+    /// A frame-sized output is made in row bands on every thread (three here: bands of 86, 86
+    /// and 84 rows): the same bytes as the formula.
+    #[test]
+    fn frame_resize_in_row_bands_matches_the_formula() {
+        let (sw, sh) = (1280, 1024);
+        let src: Vec<u8> = (0..sw * sh * 3).map(|i| ((i * 2654435761usize) >> 9) as u8).collect();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+        const { assert!(320 * 256 >= PARALLEL_MIN_PIXELS) };
+        let banded = pool.install(|| resize_linear_u8(&src, sw, sh, 320, 256));
+        assert!(banded == by_the_formula(&src, sw, [0, 0, sw, sh], 320, 256));
     }
 
     #[test]

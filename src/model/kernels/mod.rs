@@ -21,7 +21,7 @@ pub mod epilogue;
 pub mod nhwc;
 pub mod pool;
 mod segments;
-mod threads;
+pub mod threads;
 pub mod simd;
 
 pub use conv::ConvWeights;

@@ -1,4 +1,98 @@
-//! Running a whole multi-stage pass on one of rayon's workers.
+//! The thread pool the kernels run on: its size, each worker pinned to a core of its own, and
+//! running a whole multi-stage pass on one of its workers.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Whether `configure` pinned the global pool's workers.
+static PINNED: AtomicBool = AtomicBool::new(false);
+
+/// Whether this process's compute workers are pinned to cores of their own (`configure`).
+pub fn pinned() -> bool {
+    PINNED.load(Ordering::Relaxed)
+}
+
+/// Set the pool's size (`None`: `RAYON_NUM_THREADS` if set, else every core this process may
+/// run on) for rayon and candle (its barrier pool reads `CANDLE_NUM_THREADS`; `gemm` uses
+/// rayon's global pool), pin each rayon worker to a core of its own unless
+/// `SURGSCENE_PIN_THREADS=0`, and return the size. Both pools are sized lazily on first use, so
+/// call this once, at the start of the process, before any candle or rayon work.
+///
+/// Why pin (docs/PERFORMANCE.md, log entry 62): a worker that slept through an idle gap (a
+/// live stream's 66 ms between frames) is woken onto the core of the thread that woke it, which
+/// is busy with the other half of the work, and the scheduler moved it to the idle core only
+/// milliseconds later. On this 2-vCPU VM five back-to-back two-way splits of 2 × 1 ms took
+/// 9.8 ms after 60 ms idle instead of 5.4 with pinned workers: the second core sat idle. Pinned,
+/// a worker can only run on its own core. Not pinned where there are more workers than cores
+/// (they would share cores for good), nor if `sched_setaffinity` refuses (a warning says so).
+pub fn configure(requested: Option<usize>) -> anyhow::Result<usize> {
+    let from_env = std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse::<usize>().ok()).filter(|&n| n > 0);
+    let n = match requested {
+        Some(0) => anyhow::bail!("--threads 0: need at least one thread"),
+        Some(n) => n,
+        None => from_env.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+    };
+    // SAFETY (edition 2021 `set_var` is safe to call, but not thread-safe): this runs at the
+    // start of the command, before it or any library spawns threads that read the environment.
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    std::env::set_var("CANDLE_NUM_THREADS", n.to_string());
+    let cores = pinning_cores(n);
+    let mut builder = rayon::ThreadPoolBuilder::new().num_threads(n);
+    if let Some(cores) = cores.clone() {
+        builder = builder.start_handler(move |i| pin_current_thread(cores[i]));
+    }
+    // Fails only if the global pool already exists (e.g. in a test process); then the count
+    // above still governs candle's own pool, and we say so.
+    if builder.build_global().is_err() && rayon::current_num_threads() != n {
+        tracing::warn!(requested = n, actual = rayon::current_num_threads(), "rayon's global pool was already built");
+    } else {
+        PINNED.store(cores.is_some(), Ordering::Relaxed);
+        tracing::debug!(threads = n, pinned_to = ?cores, "compute pool");
+    }
+    Ok(n)
+}
+
+/// The cores to pin `n` workers to — the first `n` this process may run on — or None where
+/// pinning is off, impossible or unwise.
+fn pinning_cores(n: usize) -> Option<Vec<usize>> {
+    if std::env::var("SURGSCENE_PIN_THREADS").is_ok_and(|v| matches!(v.trim(), "0" | "false" | "off" | "no")) {
+        return None;
+    }
+    let allowed = allowed_cores()?;
+    (n > 1 && n <= allowed.len()).then(|| allowed[..n].to_vec())
+}
+
+#[cfg(target_os = "linux")]
+fn allowed_cores() -> Option<Vec<usize>> {
+    // SAFETY: a zeroed `cpu_set_t` is a valid empty set; the kernel fills it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return None;
+        }
+        Some((0..libc::CPU_SETSIZE as usize).filter(|&c| libc::CPU_ISSET(c, &set)).collect())
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn allowed_cores() -> Option<Vec<usize>> {
+    None
+}
+
+#[cfg(target_os = "linux")]
+fn pin_current_thread(core: usize) {
+    // SAFETY: as above; `sched_setaffinity(0, …)` acts on the calling thread only.
+    let ok = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(core, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+    };
+    if !ok {
+        tracing::warn!(core, error = %std::io::Error::last_os_error(), "could not pin a compute thread to its core; it runs unpinned");
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn pin_current_thread(_core: usize) {}
 
 /// Runs `f` on a rayon worker (when there are several threads and this is not one already).
 /// A parallel loop started from outside the pool hands its job over and puts the caller to
@@ -12,5 +106,28 @@ pub fn in_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
         out.expect("rayon::scope ran its body")
     } else {
         f()
+    }
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn workers_are_pinned_to_distinct_allowed_cores_unless_switched_off() {
+        let allowed = allowed_cores().expect("sched_getaffinity works on Linux");
+        assert!(!allowed.is_empty());
+        if allowed.len() >= 2 {
+            assert_eq!(pinning_cores(2), Some(allowed[..2].to_vec()));
+        }
+        assert_eq!(pinning_cores(1), None, "one worker has nothing to share");
+        assert_eq!(pinning_cores(allowed.len() + 1), None, "more workers than cores");
+        // A pinned thread reports exactly its core afterwards.
+        let core = *allowed.last().unwrap();
+        let seen = std::thread::spawn(move || {
+            pin_current_thread(core);
+            allowed_cores()
+        });
+        assert_eq!(seen.join().unwrap(), Some(vec![core]));
     }
 }
