@@ -13,8 +13,8 @@ pub fn pinned() -> bool {
 
 /// Set the pool's size (`None`: `RAYON_NUM_THREADS` if set, else every core this process may
 /// run on) for rayon and candle (its barrier pool reads `CANDLE_NUM_THREADS`; `gemm` uses
-/// rayon's global pool), pin each rayon worker to a core of its own unless
-/// `SURGSCENE_PIN_THREADS=0`, and return the size. Both pools are sized lazily on first use, so
+/// rayon's global pool), pin each rayon worker to a core of its own where the process owns
+/// its cores (`pinning_cores`; `SURGSCENE_PIN_THREADS` overrides), and return the size. Both pools are sized lazily on first use, so
 /// call this once, at the start of the process, before any candle or rayon work.
 ///
 /// Why pin (docs/PERFORMANCE.md, log entry 62): a worker that slept through an idle gap (a
@@ -22,8 +22,8 @@ pub fn pinned() -> bool {
 /// is busy with the other half of the work, and the scheduler moved it to the idle core only
 /// milliseconds later. On this 2-vCPU VM five back-to-back two-way splits of 2 × 1 ms took
 /// 9.8 ms after 60 ms idle instead of 5.4 with pinned workers: the second core sat idle. Pinned,
-/// a worker can only run on its own core. Not pinned where there are more workers than cores
-/// (they would share cores for good), nor if `sched_setaffinity` refuses (a warning says so).
+/// a worker can only run on its own core. If `sched_setaffinity` refuses, the worker runs
+/// unpinned and a warning says so.
 pub fn configure(requested: Option<usize>) -> anyhow::Result<usize> {
     let from_env = std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse::<usize>().ok()).filter(|&n| n > 0);
     let n = match requested {
@@ -51,14 +51,23 @@ pub fn configure(requested: Option<usize>) -> anyhow::Result<usize> {
     Ok(n)
 }
 
-/// The cores to pin `n` workers to — the first `n` this process may run on — or None where
-/// pinning is off, impossible or unwise.
+/// The cores to pin `n` workers to, or None. `SURGSCENE_PIN_THREADS=0` (or `false`, `off`):
+/// never; `=1` (or `true`, `on`): the first `n` cores this process may use, where it may use at
+/// least `n`; unset: only where the pool has exactly one worker per allowed core — the process
+/// owns its cores (a 2-vCPU VM, a container with a CPU set). Not on a larger machine, where many
+/// processes each pinning to "the first n" would pile onto the same cores.
 fn pinning_cores(n: usize) -> Option<Vec<usize>> {
-    if std::env::var("SURGSCENE_PIN_THREADS").is_ok_and(|v| matches!(v.trim(), "0" | "false" | "off" | "no")) {
-        return None;
-    }
-    let allowed = allowed_cores()?;
-    (n > 1 && n <= allowed.len()).then(|| allowed[..n].to_vec())
+    let setting = std::env::var("SURGSCENE_PIN_THREADS").ok();
+    pinning_cores_for(n, setting.as_deref(), &allowed_cores()?)
+}
+
+fn pinning_cores_for(n: usize, setting: Option<&str>, allowed: &[usize]) -> Option<Vec<usize>> {
+    let wanted = match setting.map(str::trim) {
+        Some("0" | "false" | "off" | "no") => return None,
+        Some("1" | "true" | "on" | "yes") => n <= allowed.len(),
+        _ => n == allowed.len(),
+    };
+    (n > 1 && wanted).then(|| allowed[..n].to_vec())
 }
 
 #[cfg(target_os = "linux")]
@@ -114,15 +123,22 @@ mod tests {
     use super::*;
 
     #[test]
-    fn workers_are_pinned_to_distinct_allowed_cores_unless_switched_off() {
+    fn workers_are_pinned_where_the_process_owns_its_cores_or_is_told_to() {
+        let four = [0, 1, 2, 3];
+        // Unset: one worker per allowed core pins; fewer workers than cores do not.
+        assert_eq!(pinning_cores_for(4, None, &four), Some(vec![0, 1, 2, 3]));
+        assert_eq!(pinning_cores_for(2, None, &four), None);
+        // Forced on: the first n allowed cores, where there are enough.
+        assert_eq!(pinning_cores_for(2, Some("1"), &[3, 5, 7]), Some(vec![3, 5]));
+        assert_eq!(pinning_cores_for(5, Some("on"), &four), None);
+        // Off, and a single worker: never.
+        assert_eq!(pinning_cores_for(4, Some("0"), &four), None);
+        assert_eq!(pinning_cores_for(1, None, &[2]), None);
+    }
+
+    #[test]
+    fn a_pinned_thread_runs_on_its_core_only() {
         let allowed = allowed_cores().expect("sched_getaffinity works on Linux");
-        assert!(!allowed.is_empty());
-        if allowed.len() >= 2 {
-            assert_eq!(pinning_cores(2), Some(allowed[..2].to_vec()));
-        }
-        assert_eq!(pinning_cores(1), None, "one worker has nothing to share");
-        assert_eq!(pinning_cores(allowed.len() + 1), None, "more workers than cores");
-        // A pinned thread reports exactly its core afterwards.
         let core = *allowed.last().unwrap();
         let seen = std::thread::spawn(move || {
             pin_current_thread(core);
