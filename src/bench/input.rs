@@ -23,6 +23,18 @@ pub enum Encoding {
     Ppm,
 }
 
+impl Encoding {
+    /// The name `--encoding` takes and the JSON reports (`jpeg-restart`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Encoding::Jpeg => "jpeg",
+            Encoding::JpegRestart => "jpeg-restart",
+            Encoding::Png => "png",
+            Encoding::Ppm => "ppm",
+        }
+    }
+}
+
 /// One encoded frame and its boxes.
 #[derive(Debug, Clone)]
 pub struct BenchFrame {
@@ -125,6 +137,15 @@ pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn encoding_names_are_the_flag_values_and_the_json_ones() {
+        use clap::ValueEnum;
+        for e in Encoding::value_variants() {
+            assert_eq!(e.to_possible_value().unwrap().get_name(), e.name());
+            assert_eq!(serde_json::to_value(e).unwrap(), e.name());
+        }
+    }
 
     fn classes() -> Vec<String> {
         crate::labels::NODE_CLASSES.iter().map(|s| s.to_string()).collect()

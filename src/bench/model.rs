@@ -406,8 +406,8 @@ fn save_io(model: &MtlModel, encoded: &[u8], boxes: &[crate::protocol::BoxInput]
 /// The readable table `bench model` prints without `--json`.
 pub fn render_text(r: &ModelBenchReport) -> String {
     let mut s = format!(
-        "surgscene bench model: {} ({} variant, {}), input {}x{}, {} boxes, frame {}x{} {:?} ({} bytes)\n",
-        r.model.name, r.model.variant, r.model.weights, r.model.input[0], r.model.input[1], r.model.boxes, r.frame[0], r.frame[1], r.encoding, r.encoded_bytes
+        "surgscene bench model: {} ({} variant, {}), input {}x{}, {} boxes, frame {}x{} {} ({} bytes)\n",
+        r.model.name, r.model.variant, r.model.weights, r.model.input[0], r.model.input[1], r.model.boxes, r.frame[0], r.frame[1], r.encoding.name(), r.encoded_bytes
     );
     s += &format!("cpu: {} | threads {}{} | dtype {:?} | {} iterations after {} warm-up\n", r.cpu, r.threads, if r.threads_pinned { " (pinned)" } else { "" }, r.dtype, r.iters, r.warmup);
     s += &format!("caption: {}\n\n{} (ms)\n", r.caption, format_header(16));

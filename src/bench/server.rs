@@ -555,14 +555,14 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
 pub fn render_text(r: &ServerBenchReport) -> String {
     let mb = |b: Option<u64>| b.map(|v| format!("{:.1} MiB", super::rss::mib(v))).unwrap_or_else(|| "n/a".into());
     let mut s = format!(
-        "surgscene bench server: {} | {} | threads {}{} | frame {}x{} {:?} ({} bytes), {} boxes | RSS after start {} | sessions {}\n",
+        "surgscene bench server: {} | {} | threads {}{} | frame {}x{} {} ({} bytes), {} boxes | RSS after start {} | sessions {}\n",
         r.target,
         r.cpu,
         r.threads,
         if r.threads_pinned { " (pinned)" } else { "" },
         r.frame[0],
         r.frame[1],
-        r.encoding,
+        r.encoding.name(),
         r.encoded_bytes,
         r.boxes,
         mb(r.rss_after_start_bytes),

@@ -41,6 +41,9 @@ pub struct PrecisionArgs {
     pub frames_per_sequence: usize,
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Pin the compute workers to cores of their own (see `serve --help`).
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "auto")]
+    pub pin_threads: crate::model::kernels::threads::Pinning,
     /// Seed of the synthetic scenes.
     #[arg(long, default_value_t = 41)]
     pub seed: u64,
@@ -69,6 +72,9 @@ pub struct ModelArgs {
     /// Threads for candle/rayon (default: RAYON_NUM_THREADS, else all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Pin the compute workers to cores of their own (see `serve --help`).
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "auto")]
+    pub pin_threads: crate::model::kernels::threads::Pinning,
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: BenchDtype,
     /// Timed iterations.
@@ -135,6 +141,9 @@ pub struct ServerArgs {
     pub distinct_frames: usize,
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Pin the compute workers to cores of their own (see `serve --help`).
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "auto")]
+    pub pin_threads: crate::model::kernels::threads::Pinning,
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
     /// Session log folder of the in-process server (as `serve --data-dir`); default: a fresh
@@ -161,7 +170,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
-    crate::model::kernels::threads::configure(a.threads)?;
+    crate::model::kernels::threads::configure(a.threads, a.pin_threads)?;
     if a.frames == 0 {
         anyhow::bail!("--frames 0: compare at least one frame");
     }
@@ -193,7 +202,7 @@ fn seconds(v: f64, flag: &str) -> anyhow::Result<Duration> {
 }
 
 fn model(a: ModelArgs) -> anyhow::Result<()> {
-    let threads = crate::model::kernels::threads::configure(a.threads)?;
+    let threads = crate::model::kernels::threads::configure(a.threads, a.pin_threads)?;
     let size = a.size.as_deref().map(parse_size).transpose().map_err(|e| anyhow::anyhow!("--size: {e}"))?;
     let frame = parse_size(&a.frame).map_err(|e| anyhow::anyhow!("--frame: {e}"))?;
     let opts = ModelBenchOptions {
@@ -221,7 +230,7 @@ fn model(a: ModelArgs) -> anyhow::Result<()> {
 }
 
 fn server(a: ServerArgs) -> anyhow::Result<()> {
-    let threads = crate::model::kernels::threads::configure(a.threads)?;
+    let threads = crate::model::kernels::threads::configure(a.threads, a.pin_threads)?;
     let opts = ServerBenchOptions {
         weights: a.weights,
         server: a.server,

@@ -32,6 +32,13 @@ pub struct Args {
     /// frames). 0: listen at once.
     #[arg(long, env = "SURGSCENE_WARMUP_FRAMES", default_value_t = crate::engine::warmup::DEFAULT_WARMUP_FRAMES)]
     pub warmup_frames: usize,
+    /// Pin the model's compute workers (one per core, or RAYON_NUM_THREADS) to cores of their
+    /// own. `auto`: where there is one worker per core the process may use (a small VM, a
+    /// container with a CPU set) — a worker woken after the idle gap between two frames
+    /// otherwise waits for a core (docs/DEPLOY.md); `on`: also with fewer workers than cores;
+    /// `off`: never.
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "auto")]
+    pub pin_threads: crate::model::kernels::threads::Pinning,
     /// Address to listen on (default 127.0.0.1:8080).
     #[arg(long, env = "SURGSCENE_ADDR")]
     pub addr: Option<SocketAddr>,
@@ -155,9 +162,8 @@ pub fn load_model(dir: &Path, precision: PrecisionArg) -> anyhow::Result<Arc<dyn
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.to_config()?;
     init_logging(cfg.log_format);
-    // The compute pool (RAYON_NUM_THREADS, else every core; workers pinned unless
-    // SURGSCENE_PIN_THREADS=0), before the model's first tensor op.
-    crate::model::kernels::threads::configure(None)?;
+    // The compute pool (RAYON_NUM_THREADS, else every core), before the model's first op.
+    crate::model::kernels::threads::configure(None, args.pin_threads)?;
     let weights = cfg.weights.clone().unwrap_or_else(default_weights_dir);
     let model = load_model(&weights, args.precision).with_context(|| format!("loading the model from {}", weights.display()))?;
     let precision = model.info().precision;

@@ -3,6 +3,23 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
+/// Whether to pin the compute workers to cores of their own (`--pin-threads`,
+/// `SURGSCENE_PIN_THREADS`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Pinning {
+    /// Where the pool has exactly one worker per core the process may use: it owns its cores
+    /// (a small VM, a container with a CPU set). Not on a larger machine, where many processes
+    /// each pinning to "the first N" would pile onto the same cores.
+    #[default]
+    Auto,
+    /// To the first N cores the process may use, where there are at least N.
+    #[value(alias = "1", alias = "true")]
+    On,
+    /// Never.
+    #[value(alias = "0", alias = "false")]
+    Off,
+}
+
 /// Whether `configure` pinned the global pool's workers.
 static PINNED: AtomicBool = AtomicBool::new(false);
 
@@ -13,8 +30,8 @@ pub fn pinned() -> bool {
 
 /// Set the pool's size (`None`: `RAYON_NUM_THREADS` if set, else every core this process may
 /// run on) for rayon and candle (its barrier pool reads `CANDLE_NUM_THREADS`; `gemm` uses
-/// rayon's global pool), pin each rayon worker to a core of its own where the process owns
-/// its cores (`pinning_cores`; `SURGSCENE_PIN_THREADS` overrides), and return the size. Both pools are sized lazily on first use, so
+/// rayon's global pool), pin each rayon worker to a core of its own as `pinning` says, and
+/// return the size. Both pools are sized lazily on first use, so
 /// call this once, at the start of the process, before any candle or rayon work.
 ///
 /// Why pin (docs/PERFORMANCE.md, log entry 62): a worker that slept through an idle gap (a
@@ -24,7 +41,7 @@ pub fn pinned() -> bool {
 /// 9.8 ms after 60 ms idle instead of 5.4 with pinned workers: the second core sat idle. Pinned,
 /// a worker can only run on its own core. If `sched_setaffinity` refuses, the worker runs
 /// unpinned and a warning says so.
-pub fn configure(requested: Option<usize>) -> anyhow::Result<usize> {
+pub fn configure(requested: Option<usize>, pinning: Pinning) -> anyhow::Result<usize> {
     let from_env = std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse::<usize>().ok()).filter(|&n| n > 0);
     let n = match requested {
         Some(0) => anyhow::bail!("--threads 0: need at least one thread"),
@@ -35,7 +52,7 @@ pub fn configure(requested: Option<usize>) -> anyhow::Result<usize> {
     // start of the command, before it or any library spawns threads that read the environment.
     std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     std::env::set_var("CANDLE_NUM_THREADS", n.to_string());
-    let cores = pinning_cores(n);
+    let cores = allowed_cores().and_then(|allowed| pinning_cores(n, pinning, &allowed));
     let mut builder = rayon::ThreadPoolBuilder::new().num_threads(n);
     if let Some(cores) = cores.clone() {
         builder = builder.start_handler(move |i| pin_current_thread(cores[i]));
@@ -51,21 +68,12 @@ pub fn configure(requested: Option<usize>) -> anyhow::Result<usize> {
     Ok(n)
 }
 
-/// The cores to pin `n` workers to, or None. `SURGSCENE_PIN_THREADS=0` (or `false`, `off`):
-/// never; `=1` (or `true`, `on`): the first `n` cores this process may use, where it may use at
-/// least `n`; unset: only where the pool has exactly one worker per allowed core — the process
-/// owns its cores (a 2-vCPU VM, a container with a CPU set). Not on a larger machine, where many
-/// processes each pinning to "the first n" would pile onto the same cores.
-fn pinning_cores(n: usize) -> Option<Vec<usize>> {
-    let setting = std::env::var("SURGSCENE_PIN_THREADS").ok();
-    pinning_cores_for(n, setting.as_deref(), &allowed_cores()?)
-}
-
-fn pinning_cores_for(n: usize, setting: Option<&str>, allowed: &[usize]) -> Option<Vec<usize>> {
-    let wanted = match setting.map(str::trim) {
-        Some("0" | "false" | "off" | "no") => return None,
-        Some("1" | "true" | "on" | "yes") => n <= allowed.len(),
-        _ => n == allowed.len(),
+/// The cores to pin `n` workers to under `pinning`, of the `allowed` ones; None: do not pin.
+fn pinning_cores(n: usize, pinning: Pinning, allowed: &[usize]) -> Option<Vec<usize>> {
+    let wanted = match pinning {
+        Pinning::Auto => n == allowed.len(),
+        Pinning::On => n <= allowed.len(),
+        Pinning::Off => false,
     };
     (n > 1 && wanted).then(|| allowed[..n].to_vec())
 }
@@ -124,16 +132,20 @@ mod tests {
 
     #[test]
     fn workers_are_pinned_where_the_process_owns_its_cores_or_is_told_to() {
+        use clap::ValueEnum;
+        // The environment's spellings.
+        assert_eq!(Pinning::from_str("0", true), Ok(Pinning::Off));
+        assert_eq!(Pinning::from_str("1", true), Ok(Pinning::On));
         let four = [0, 1, 2, 3];
-        // Unset: one worker per allowed core pins; fewer workers than cores do not.
-        assert_eq!(pinning_cores_for(4, None, &four), Some(vec![0, 1, 2, 3]));
-        assert_eq!(pinning_cores_for(2, None, &four), None);
-        // Forced on: the first n allowed cores, where there are enough.
-        assert_eq!(pinning_cores_for(2, Some("1"), &[3, 5, 7]), Some(vec![3, 5]));
-        assert_eq!(pinning_cores_for(5, Some("on"), &four), None);
+        // Auto: one worker per allowed core pins; fewer workers than cores do not.
+        assert_eq!(pinning_cores(4, Pinning::Auto, &four), Some(vec![0, 1, 2, 3]));
+        assert_eq!(pinning_cores(2, Pinning::Auto, &four), None);
+        // On: the first n allowed cores, where there are enough.
+        assert_eq!(pinning_cores(2, Pinning::On, &[3, 5, 7]), Some(vec![3, 5]));
+        assert_eq!(pinning_cores(5, Pinning::On, &four), None);
         // Off, and a single worker: never.
-        assert_eq!(pinning_cores_for(4, Some("0"), &four), None);
-        assert_eq!(pinning_cores_for(1, None, &[2]), None);
+        assert_eq!(pinning_cores(4, Pinning::Off, &four), None);
+        assert_eq!(pinning_cores(1, Pinning::Auto, &[2]), None);
     }
 
     #[test]
