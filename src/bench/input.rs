@@ -50,19 +50,6 @@ pub fn encode_ppm(img: &image::RgbImage) -> Vec<u8> {
     [format!("P6\n{} {}\n255\n", img.width(), img.height()).as_bytes(), img.as_raw()].concat()
 }
 
-/// JPEG of an RGB image with a restart marker at the start of every MCU row, 4:4:4 like
-/// `image`'s encoder (so the two encodings differ only in the markers).
-pub fn encode_jpeg_restart_rows(img: &image::RgbImage, quality: u8) -> anyhow::Result<Vec<u8>> {
-    let (w, h) = (u16::try_from(img.width())?, u16::try_from(img.height())?);
-    let mut out = Vec::new();
-    let mut encoder = jpeg_encoder::Encoder::new(&mut out, quality);
-    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::R_4_4_4);
-    // One 8×8 MCU per 8 columns at 4:4:4: a marker every row of them.
-    encoder.set_restart_interval(w.div_ceil(8));
-    encoder.encode(img.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)?;
-    Ok(out)
-}
-
 /// Render frame `index` of synthetic sequence 0 (source domain) at `width × height`, encode
 /// it, and give it `n_boxes` boxes: the scene's own tissue and instrument boxes first, then
 /// (if the scene has fewer) deterministic extra instrument boxes; `node_classes` names them.
@@ -114,7 +101,7 @@ pub fn synthetic_frame(
     let mut encoded = Vec::new();
     match encoding {
         Encoding::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut encoded, 90).encode_image(&frame.image)?,
-        Encoding::JpegRestart => encoded = encode_jpeg_restart_rows(&frame.image, 90)?,
+        Encoding::JpegRestart => encoded = crate::server::jpeg_strips::encode_with_restart_rows(&frame.image, 90)?,
         Encoding::Png => frame.image.write_to(&mut std::io::Cursor::new(&mut encoded), image::ImageFormat::Png)?,
         Encoding::Ppm => encoded = encode_ppm(&frame.image),
     }

@@ -63,9 +63,9 @@ impl DemoFrames {
             return Ok(f.clone());
         }
         let f = self.renderer.frame(i);
-        let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 85)
-            .encode_image(&f.image)
+        // With restart markers, as a capture pipeline should send them: the server decodes the
+        // frame in strips on every core (`server::jpeg_strips`).
+        let jpeg = crate::server::jpeg_strips::encode_with_restart_rows(&f.image, 85)
             .map_err(|e| ClientError::Frame(format!("demo frame {i}: JPEG encoding failed: {e}")))?;
         let boxes = f
             .objects

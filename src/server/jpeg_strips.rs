@@ -40,6 +40,21 @@ const MIN_INTERVALS_PER_STRIP: [usize; 2] = [2, 8];
 /// Strips decoded with context rows land here first (their own rows are then copied out).
 static STRIP_PIXELS: BufferPool<u8> = BufferPool::bounded(8, 16 << 20);
 
+/// The client's side: a JPEG of `img` with a restart marker at the start of every MCU row (as
+/// `cjpeg -restart 1` writes it), 4:4:4 like `image`'s encoder, so that [`decode`] can split it
+/// into strips. The markers cost ≈ 0.2 % of the file (log entry 62). Used by the benchmarks'
+/// `--encoding jpeg-restart` and the `serve --demo` source.
+pub fn encode_with_restart_rows(img: &image::RgbImage, quality: u8) -> anyhow::Result<Vec<u8>> {
+    let (w, h) = (u16::try_from(img.width())?, u16::try_from(img.height())?);
+    let mut out = Vec::new();
+    let mut encoder = jpeg_encoder::Encoder::new(&mut out, quality);
+    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::R_4_4_4);
+    // One 8×8 MCU per 8 columns at 4:4:4: a marker every row of them.
+    encoder.set_restart_interval(w.div_ceil(8));
+    encoder.encode(img.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)?;
+    Ok(out)
+}
+
 /// Where the parts of a strip-decodable JPEG are.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Layout {
@@ -442,7 +457,7 @@ mod tests {
         let l = layout(&jpeg).unwrap();
         assert_eq!(l.intervals(), 16);
         assert_eq!((l.strips_for(1), l.strips_for(2), l.strips_for(4)), (1, 2, 2), "4:2:0: 8 intervals a strip at least");
-        let l = layout(&crate::bench::input::encode_jpeg_restart_rows(&frame(320, 256), 90).unwrap()).unwrap();
+        let l = layout(&encode_with_restart_rows(&frame(320, 256), 90).unwrap()).unwrap();
         assert_eq!(l.intervals(), 32);
         assert_eq!((l.strips_for(1), l.strips_for(2), l.strips_for(4), l.strips_for(8)), (1, 8, 16, 16), "4:4:4: no context rows");
     }

@@ -289,7 +289,7 @@ mod tests {
         let mut inputs: Vec<Vec<u8>> = cases.into_iter().map(|(img, f)| encode(img, f)).collect();
         inputs.push(ppm_bytes);
         // Restart markers at every MCU row: decoded in strips (three threads, twelve strips).
-        let restart = crate::bench::input::encode_jpeg_restart_rows(&rgb(8), 90).unwrap();
+        let restart = crate::server::jpeg_strips::encode_with_restart_rows(&rgb(8), 90).unwrap();
         assert_eq!(crate::server::jpeg_strips::layout(&restart).map(|l| l.strips_for(3)), Some(12));
         inputs.push(restart);
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
