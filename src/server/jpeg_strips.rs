@@ -16,8 +16,8 @@
 //! (`tests::strips_give_the_whole_decode_bit_for_bit`).
 //!
 //! Anything else — progressive or arithmetic coding, several scans, no restart markers,
-//! intervals that are not whole MCU rows, too few intervals to share — has no [`Layout`] and is
-//! decoded whole.
+//! intervals that are not whole MCU rows — has no [`Layout`] and is decoded whole, as is a frame
+//! with too few intervals to share ([`Layout::strips_for`] gives 1).
 
 use std::io::Cursor;
 use std::ops::Range;
