@@ -42,7 +42,7 @@ pub struct PrecisionArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Pin the compute workers to cores of their own (see `serve --help`).
-    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "auto")]
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "off")]
     pub pin_threads: crate::model::kernels::threads::Pinning,
     /// Seed of the synthetic scenes.
     #[arg(long, default_value_t = 41)]
@@ -73,7 +73,7 @@ pub struct ModelArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Pin the compute workers to cores of their own (see `serve --help`).
-    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "auto")]
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "off")]
     pub pin_threads: crate::model::kernels::threads::Pinning,
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: BenchDtype,
@@ -142,7 +142,7 @@ pub struct ServerArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Pin the compute workers to cores of their own (see `serve --help`).
-    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "auto")]
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "off")]
     pub pin_threads: crate::model::kernels::threads::Pinning,
     #[arg(long, default_value_t = 7)]
     pub seed: u64,

@@ -33,11 +33,13 @@ pub struct Args {
     #[arg(long, env = "SURGSCENE_WARMUP_FRAMES", default_value_t = crate::engine::warmup::DEFAULT_WARMUP_FRAMES)]
     pub warmup_frames: usize,
     /// Pin the model's compute workers (one per core, or RAYON_NUM_THREADS) to cores of their
-    /// own. `auto`: where there is one worker per core the process may use (a small VM, a
-    /// container with a CPU set) — a worker woken after the idle gap between two frames
-    /// otherwise waits for a core (docs/DEPLOY.md); `on`: also with fewer workers than cores;
-    /// `off`: never.
-    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "auto")]
+    /// own. For a box serving one camera: a worker woken after the idle gap between two frames
+    /// otherwise waits for a core (model p50 −1.2 ms on the default model), but with several
+    /// busy streams pinned workers cannot make way for the frame decoder (−20 % frames/s at 8
+    /// streams; docs/DEPLOY.md). `auto`: where there is one worker per core the process may use
+    /// (a small VM, a container with a CPU set); `on`: also with fewer workers than cores;
+    /// `off` (default): never.
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "off")]
     pub pin_threads: crate::model::kernels::threads::Pinning,
     /// Address to listen on (default 127.0.0.1:8080).
     #[arg(long, env = "SURGSCENE_ADDR")]

@@ -21,13 +21,12 @@
 
 use std::io::Cursor;
 use std::ops::Range;
-use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
 
 use image::ImageDecoder;
 
 use crate::model::kernels::buffers::BufferPool;
+use crate::model::kernels::threads::share_parts;
 
 /// Strips per thread: the calling thread starts at once, a helper from the pool only once it
 /// has woken (up to milliseconds after the frame arrives, log entry 62), so small strips let
@@ -222,37 +221,28 @@ fn decode_one(jpeg: &[u8], limits: &image::Limits, out: &mut [u8]) -> image::Ima
 }
 
 /// Decode `bytes` (of layout `layout`) as 8-bit RGB into `out` (`width·height·3` bytes) in
-/// `strips` strips: the calling thread and a helper job per thread of the rayon pool claim
-/// strips until none is left.
-///
-/// The caller never waits for a helper that has not started: it claims strips itself from the
-/// first, and at the end waits only for strips a helper has claimed and not yet finished. A
-/// helper that wakes after the last claim finds nothing to do.
+/// `strips` strips: this thread and whichever pool workers are free
+/// (`kernels::threads::share_parts`), so a busy pool never delays the frame beyond one whole
+/// decode on this thread.
 pub fn decode(bytes: &[u8], layout: &Layout, strips: usize, limits: &image::Limits, out: &mut [u8]) -> image::ImageResult<()> {
     let strips = strips.clamp(1, layout.intervals.len());
     let row_bytes = layout.width as usize * 3;
     assert_eq!(out.len(), row_bytes * layout.height as usize, "jpeg_strips::decode: output of the frame's size");
-    let task = StripTask { bytes, layout, limits, out: out.as_mut_ptr(), strips, row_bytes };
-    let shared = Arc::new(Claims { task: (&task as *const StripTask<'_>).cast(), strips, next: AtomicUsize::new(0), done: AtomicUsize::new(0), failed: Mutex::new(None) });
-    // One helper per pool thread, not one fewer: rayon wakes one sleeping worker per job, and
-    // the one woken may be pinned to (or queued on) the busy core of this thread; with a job
-    // for each, the worker of an idle core starts within ≈ 0.1 ms instead of ≈ 2 ms (log
-    // entry 62). The others find no strip left.
-    for _ in 0..rayon::current_num_threads() {
-        let shared = Arc::clone(&shared);
-        // SAFETY: `run_claims` dereferences the task only for a strip it claimed, and this
-        // function returns only after every claimed strip is done (below).
-        rayon::spawn(move || unsafe { shared.run_claims() });
-    }
-    // SAFETY: as above; this thread's own claims end before the wait.
-    unsafe { shared.run_claims() };
-    while shared.done.load(Ordering::Acquire) < strips {
-        std::hint::spin_loop();
-        std::thread::yield_now();
-    }
-    let failed = shared.failed.lock().unwrap_or_else(|p| p.into_inner()).take();
-    failed.map_or(Ok(()), Err)
+    let task = StripTask { bytes, layout, limits, out: SendPtr(out.as_mut_ptr()), strips, row_bytes };
+    let failed = Mutex::new(None);
+    share_parts(strips, |s| {
+        // SAFETY: each strip is decoded once (`share_parts`), into its own rows of `out`.
+        if let Err(e) = unsafe { task.decode_strip(s) } {
+            *failed.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+        }
+    });
+    failed.into_inner().unwrap_or_else(|p| p.into_inner()).map_or(Ok(()), Err)
 }
+
+/// The frame's output rows, shared by the threads decoding its strips (each writes its own).
+struct SendPtr(*mut u8);
+// SAFETY: strips write disjoint rows (`StripTask::decode_strip`).
+unsafe impl Sync for SendPtr {}
 
 /// One frame's strips, as the threads decoding them see it.
 struct StripTask<'a> {
@@ -260,7 +250,7 @@ struct StripTask<'a> {
     layout: &'a Layout,
     limits: &'a image::Limits,
     /// The frame's RGB rows; strip `s` writes only its own.
-    out: *mut u8,
+    out: SendPtr,
     strips: usize,
     row_bytes: usize,
 }
@@ -281,7 +271,7 @@ impl StripTask<'_> {
         let own = self.own(s);
         let rows = layout.rows(&own);
         // SAFETY: strips' rows are disjoint and inside the frame (`decode`'s length check).
-        let dst = unsafe { std::slice::from_raw_parts_mut(self.out.add(rows.start * self.row_bytes), rows.len() * self.row_bytes) };
+        let dst = unsafe { std::slice::from_raw_parts_mut(self.out.0.add(rows.start * self.row_bytes), rows.len() * self.row_bytes) };
         let context = usize::from(layout.vertical_context);
         let with = own.start.saturating_sub(context)..(own.end + context).min(n_iv);
         let jpeg = strip_jpeg(self.bytes, layout, with.clone());
@@ -297,44 +287,6 @@ impl StripTask<'_> {
         }
         STRIP_PIXELS.give(scratch);
         result
-    }
-}
-
-/// The claim counter the decoding threads share; it outlives the call (a late helper reads it).
-struct Claims {
-    /// The `StripTask`, lifetime erased: valid while a claimed strip is unfinished.
-    task: *const (),
-    strips: usize,
-    next: AtomicUsize,
-    done: AtomicUsize,
-    failed: Mutex<Option<image::ImageError>>,
-}
-
-// SAFETY: the task is only read through `run_claims`, under the claim protocol.
-unsafe impl Send for Claims {}
-unsafe impl Sync for Claims {}
-
-impl Claims {
-    /// Claim and decode strips until none is left.
-    ///
-    /// # Safety
-    /// `task` is alive while a strip claimed here is unfinished (`decode` waits for them).
-    unsafe fn run_claims(&self) {
-        loop {
-            let s = self.next.fetch_add(1, Ordering::AcqRel);
-            if s >= self.strips {
-                return;
-            }
-            // SAFETY: strip `s` is claimed, so `decode` has not returned (it waits for it).
-            let task = unsafe { &*self.task.cast::<StripTask<'_>>() };
-            let result = catch_unwind(AssertUnwindSafe(|| unsafe { task.decode_strip(s) })).unwrap_or_else(|_| {
-                Err(image::ImageError::Decoding(image::error::DecodingError::new(image::ImageFormat::Jpeg.into(), "a strip's decoder panicked")))
-            });
-            if let Err(e) = result {
-                *self.failed.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
-            }
-            self.done.fetch_add(1, Ordering::Release);
-        }
     }
 }
 

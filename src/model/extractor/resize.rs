@@ -4,8 +4,11 @@
 //! arithmetic is deterministic, so we reproduce it instead of using a float bilinear filter
 //! (which differs by one grey level at ~10 % of pixels and moves scores by ~2.5e-4).
 
+use std::sync::Mutex;
+
 use image::RgbImage;
-use rayon::prelude::*;
+
+use crate::model::kernels::threads::share_parts;
 
 /// Outputs of at least this many pixels (a resized frame, not a 224×224 crop) are made in row
 /// bands on every thread: 1280×1024 → 320×256 took ≈ 0.8 ms on one (log entry 62).
@@ -110,7 +113,14 @@ pub fn resize_region(src: &[u8], stride: usize, region: [usize; 4], dst_w: usize
     };
     let mut dst = vec![0u8; row_len * dst_h];
     if bands > 1 {
-        dst.par_chunks_mut(band_rows * row_len).zip(yt.par_chunks(band_rows)).for_each(|(d, t)| band(t, d));
+        // This thread and whichever pool workers are free (the preparer resizes beside the
+        // model's work on the pool: `share_parts` never makes it wait for that).
+        let bands: Vec<Mutex<(&[Tap], &mut [u8])>> = yt.chunks(band_rows).zip(dst.chunks_mut(band_rows * row_len)).map(Mutex::new).collect();
+        share_parts(bands.len(), |i| {
+            let mut guard = bands[i].lock().unwrap_or_else(|p| p.into_inner());
+            let (t, d) = &mut *guard;
+            band(t, d);
+        });
     } else {
         band(&yt, &mut dst);
     }

@@ -1,21 +1,27 @@
 //! The thread pool the kernels run on: its size, each worker pinned to a core of its own, and
 //! running a whole multi-stage pass on one of its workers.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 
 /// Whether to pin the compute workers to cores of their own (`--pin-threads`,
 /// `SURGSCENE_PIN_THREADS`).
+///
+/// Off by default: pinning pays where the pool sleeps between frames (one stream: model p50
+/// −1.2 ms on the default model) and costs where other busy threads need the cores (8 streams:
+/// the preparer's decodes beside the model, −20 % frames/s answered; log entry 62).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Pinning {
     /// Where the pool has exactly one worker per core the process may use: it owns its cores
     /// (a small VM, a container with a CPU set). Not on a larger machine, where many processes
     /// each pinning to "the first N" would pile onto the same cores.
-    #[default]
     Auto,
     /// To the first N cores the process may use, where there are at least N.
     #[value(alias = "1", alias = "true")]
     On,
     /// Never.
+    #[default]
     #[value(alias = "0", alias = "false")]
     Off,
 }
@@ -111,6 +117,79 @@ fn pin_current_thread(core: usize) {
 #[cfg(not(target_os = "linux"))]
 fn pin_current_thread(_core: usize) {}
 
+/// Run `work(0)`, …, `work(parts − 1)` on this thread, with one helper job per pool thread
+/// taking parts from a shared counter as soon as a worker is free; returns when every part is
+/// done. The caller never waits for a helper that has not started: it claims parts itself from
+/// the first, and at the end waits only for parts a helper has claimed and not yet finished (a
+/// helper that starts later finds none left).
+///
+/// Why not `par_iter`: that hands every part to the pool and puts the caller to sleep until the
+/// pool has run them. From a thread beside the model (the engine's preparer decoding and
+/// resizing the next frame) the parts then queue behind the model's work: with 8 streams the
+/// preparer's resize waited for the model's convolutions and the answered rate fell 116 → 95
+/// frames/s (log entry 62). Here a busy pool only means the caller does the work alone, as
+/// before.
+///
+/// A panic in a part is re-raised here once every claimed part has finished.
+pub fn share_parts(parts: usize, work: impl Fn(usize) + Sync) {
+    if parts == 0 {
+        return;
+    }
+    let work: &(dyn Fn(usize) + Sync) = &work;
+    // SAFETY (of the lifetime erasure): the pointer is dereferenced only by a thread holding a
+    // claimed part, and this function returns only after every claimed part is done.
+    let task: *const (dyn Fn(usize) + Sync + 'static) = unsafe { std::mem::transmute(work as *const (dyn Fn(usize) + Sync)) };
+    let shared = Arc::new(Parts { task, parts, next: AtomicUsize::new(0), done: AtomicUsize::new(0), panic: Mutex::new(None) });
+    // One helper per pool thread, not one fewer: rayon wakes one sleeping worker per job, and
+    // the one woken may be pinned to (or queued on) this thread's busy core.
+    for _ in 0..rayon::current_num_threads().min(parts) {
+        let shared = Arc::clone(&shared);
+        rayon::spawn(move || shared.claim_and_run());
+    }
+    shared.claim_and_run();
+    while shared.done.load(Ordering::Acquire) < parts {
+        std::hint::spin_loop();
+        std::thread::yield_now();
+    }
+    let panic = shared.panic.lock().unwrap_or_else(|p| p.into_inner()).take();
+    if let Some(payload) = panic {
+        std::panic::resume_unwind(payload);
+    }
+}
+
+/// The counter `share_parts`' threads claim parts from; it outlives the call (a late helper
+/// reads it and finds nothing left).
+struct Parts {
+    /// The caller's `work`, lifetime erased: valid while a claimed part is unfinished.
+    task: *const (dyn Fn(usize) + Sync + 'static),
+    parts: usize,
+    next: AtomicUsize,
+    done: AtomicUsize,
+    panic: Mutex<Option<Box<dyn std::any::Any + Send>>>,
+}
+
+// SAFETY: `task` is only called under the claim protocol (`share_parts`); the rest is atomics
+// and a mutex.
+unsafe impl Send for Parts {}
+unsafe impl Sync for Parts {}
+
+impl Parts {
+    fn claim_and_run(&self) {
+        loop {
+            let i = self.next.fetch_add(1, Ordering::AcqRel);
+            if i >= self.parts {
+                return;
+            }
+            // SAFETY: part `i` is claimed and unfinished, so `share_parts` has not returned.
+            let work = unsafe { &*self.task };
+            if let Err(payload) = catch_unwind(AssertUnwindSafe(|| work(i))) {
+                *self.panic.lock().unwrap_or_else(|p| p.into_inner()) = Some(payload);
+            }
+            self.done.fetch_add(1, Ordering::Release);
+        }
+    }
+}
+
 /// Runs `f` on a rayon worker (when there are several threads and this is not one already).
 /// A parallel loop started from outside the pool hands its job over and puts the caller to
 /// sleep until it is done — a futex wait and wake-up per loop, dozens per frame (every conv,
@@ -146,6 +225,24 @@ mod tests {
         // Off, and a single worker: never.
         assert_eq!(pinning_cores(4, Pinning::Off, &four), None);
         assert_eq!(pinning_cores(1, Pinning::Auto, &[2]), None);
+    }
+
+    #[test]
+    fn shared_parts_run_each_part_once_and_re_raise_a_panic() {
+        let hits: Vec<AtomicUsize> = (0..37).map(|_| AtomicUsize::new(0)).collect();
+        share_parts(hits.len(), |i| {
+            hits[i].fetch_add(1, Ordering::Relaxed);
+        });
+        assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
+        // From inside a busy pool as well (the caller is a worker).
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+        let sum = AtomicUsize::new(0);
+        pool.install(|| share_parts(100, |i| {
+            sum.fetch_add(i, Ordering::Relaxed);
+        }));
+        assert_eq!(sum.load(Ordering::Relaxed), 4950);
+        let r = std::panic::catch_unwind(|| share_parts(8, |i| assert!(i != 5, "part five")));
+        assert!(r.is_err(), "a part's panic reaches the caller");
     }
 
     #[test]
