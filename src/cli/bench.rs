@@ -10,6 +10,24 @@ use crate::bench::peak::PeakOptions;
 use crate::bench::server::{ServerBenchOptions, SessionStore};
 use crate::model::config::Variant;
 
+/// The compute pool every benchmark sizes before its first tensor op.
+#[derive(Debug, clap::Args)]
+pub struct PoolArgs {
+    /// Threads for candle/rayon (default: RAYON_NUM_THREADS, else all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Pin the compute workers to cores of their own (see `serve --help`).
+    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "off")]
+    pub pin_threads: crate::model::kernels::threads::Pinning,
+}
+
+impl PoolArgs {
+    /// Size (and pin) the pool; the thread count.
+    fn configure(&self) -> anyhow::Result<usize> {
+        crate::model::kernels::threads::configure(self.threads, self.pin_threads)
+    }
+}
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     #[command(subcommand)]
@@ -39,11 +57,8 @@ pub struct PrecisionArgs {
     pub frames: usize,
     #[arg(long, default_value_t = 10)]
     pub frames_per_sequence: usize,
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// Pin the compute workers to cores of their own (see `serve --help`).
-    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "off")]
-    pub pin_threads: crate::model::kernels::threads::Pinning,
+    #[command(flatten)]
+    pub pool: PoolArgs,
     /// Seed of the synthetic scenes.
     #[arg(long, default_value_t = 41)]
     pub seed: u64,
@@ -70,11 +85,8 @@ pub struct ModelArgs {
     #[arg(long, default_value_t = 3)]
     pub boxes: usize,
     /// Threads for candle/rayon (default: RAYON_NUM_THREADS, else all cores).
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// Pin the compute workers to cores of their own (see `serve --help`).
-    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "off")]
-    pub pin_threads: crate::model::kernels::threads::Pinning,
+    #[command(flatten)]
+    pub pool: PoolArgs,
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: BenchDtype,
     /// Timed iterations.
@@ -139,11 +151,8 @@ pub struct ServerArgs {
     /// Distinct synthetic frames each stream cycles through.
     #[arg(long, default_value_t = 8)]
     pub distinct_frames: usize,
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// Pin the compute workers to cores of their own (see `serve --help`).
-    #[arg(long, env = "SURGSCENE_PIN_THREADS", value_enum, default_value = "off")]
-    pub pin_threads: crate::model::kernels::threads::Pinning,
+    #[command(flatten)]
+    pub pool: PoolArgs,
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
     /// Session log folder of the in-process server (as `serve --data-dir`); default: a fresh
@@ -170,7 +179,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
-    crate::model::kernels::threads::configure(a.threads, a.pin_threads)?;
+    a.pool.configure()?;
     if a.frames == 0 {
         anyhow::bail!("--frames 0: compare at least one frame");
     }
@@ -202,7 +211,7 @@ fn seconds(v: f64, flag: &str) -> anyhow::Result<Duration> {
 }
 
 fn model(a: ModelArgs) -> anyhow::Result<()> {
-    let threads = crate::model::kernels::threads::configure(a.threads, a.pin_threads)?;
+    let threads = a.pool.configure()?;
     let size = a.size.as_deref().map(parse_size).transpose().map_err(|e| anyhow::anyhow!("--size: {e}"))?;
     let frame = parse_size(&a.frame).map_err(|e| anyhow::anyhow!("--frame: {e}"))?;
     let opts = ModelBenchOptions {
@@ -230,7 +239,7 @@ fn model(a: ModelArgs) -> anyhow::Result<()> {
 }
 
 fn server(a: ServerArgs) -> anyhow::Result<()> {
-    let threads = crate::model::kernels::threads::configure(a.threads, a.pin_threads)?;
+    let threads = a.pool.configure()?;
     let opts = ServerBenchOptions {
         weights: a.weights,
         server: a.server,

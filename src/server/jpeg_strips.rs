@@ -26,6 +26,7 @@ use std::sync::Mutex;
 use image::ImageDecoder;
 
 use crate::model::kernels::buffers::BufferPool;
+use crate::model::kernels::conv::SendPtr;
 use crate::model::kernels::threads::share_parts;
 
 /// Strips per thread: the calling thread starts at once, a helper from the pool only once it
@@ -239,18 +240,13 @@ pub fn decode(bytes: &[u8], layout: &Layout, strips: usize, limits: &image::Limi
     failed.into_inner().unwrap_or_else(|p| p.into_inner()).map_or(Ok(()), Err)
 }
 
-/// The frame's output rows, shared by the threads decoding its strips (each writes its own).
-struct SendPtr(*mut u8);
-// SAFETY: strips write disjoint rows (`StripTask::decode_strip`).
-unsafe impl Sync for SendPtr {}
-
 /// One frame's strips, as the threads decoding them see it.
 struct StripTask<'a> {
     bytes: &'a [u8],
     layout: &'a Layout,
     limits: &'a image::Limits,
     /// The frame's RGB rows; strip `s` writes only its own.
-    out: SendPtr,
+    out: SendPtr<u8>,
     strips: usize,
     row_bytes: usize,
 }

@@ -49,8 +49,8 @@ const MAX_TILE_ROWS: usize = 256;
 const MIN_IMPLICIT_CIN: usize = 16;
 
 /// A raw pointer into an output map that may cross into rayon tasks; each task writes a
-/// disjoint set of pixels.
-pub(super) struct SendPtr<T = f32>(pub(super) *mut T);
+/// disjoint set of pixels (also the JPEG strip decoder's rows, `server::jpeg_strips`).
+pub(crate) struct SendPtr<T = f32>(pub(crate) *mut T);
 unsafe impl<T> Send for SendPtr<T> {}
 unsafe impl<T> Sync for SendPtr<T> {}
 

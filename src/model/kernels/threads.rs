@@ -1,5 +1,6 @@
-//! The thread pool the kernels run on: its size, each worker pinned to a core of its own, and
-//! running a whole multi-stage pass on one of its workers.
+//! The thread pool the kernels run on: its size and (optionally) each worker pinned to a core of
+//! its own; work shared between a busy caller and whichever workers are free; and running a
+//! whole multi-stage pass on one of its workers.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
