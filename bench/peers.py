@@ -363,7 +363,7 @@ def render_md(o):
         "",
         "## Extractor (same weights, same input tensor)",
         "",
-        "| workload | GFLOP | surgscene f32 | surgscene bf16 | PyTorch eager | ORT f32 | OpenVINO f32 | OpenVINO bf16 | surgscene f32 / best f32 peer | surgscene bf16 / OV bf16 | surgscene f32 GFLOP/s (% FMA peak) | surgscene bf16 GFLOP/s (% AMX peak) |",
+        "| workload | GFLOP | surgscene f32 | surgscene bf16 | PyTorch eager | ORT f32 | OpenVINO f32 | OpenVINO bf16 | surgscene f32 / best f32 peer | surgscene bf16 / OV bf16 | surgscene f32 effective GFLOP/s (% FMA peak) | surgscene bf16 GFLOP/s (% AMX peak) |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for wl, r in o["workloads"].items():
@@ -384,7 +384,11 @@ def render_md(o):
               "timed (`bench model`'s `extractor_alone`). Inside the frame pipeline, with the heads running between "
               "two frames, the same extractor took (medians, ms): "
               + "; ".join(f"{r['title']}: f32 {fmt(r['medians_ms'].get('surgscene-pipeline'))}, bf16 "
-                          f"{fmt(r['medians_ms'].get('surgscene-bf16-pipeline'))}" for r in o["workloads"].values()) + "."]
+                          f"{fmt(r['medians_ms'].get('surgscene-bf16-pipeline'))}" for r in o["workloads"].values()) + ".",
+              "", "GFLOP counts every conv's multiply-adds as a direct convolution computes them. surgscene's f32 "
+              "path runs the 3×3 stride-1 convs as Winograd F(2×2, 3×3), 16 products per 2×2 outputs instead of 36 "
+              "(src/model/kernels/conv_winograd.rs), so its *effective* rate can approach or pass the FMA peak; "
+              "the products it executes are ≈ 0.51× those GFLOP on the paper crop variant."]
     lines += ["", "### The same run read three ways", "",
               "On a shared host one engine's median can move by half between runs. Besides the ratio of medians "
               "above: the ratio of each engine's fastest iteration (best of), and the median over rounds of the "

@@ -19,7 +19,7 @@ use surgscene::model::extractor::ConvBackend;
 use surgscene::model::init::init_model;
 use surgscene::model::extractor::Precision;
 use surgscene::model::kernels::amx::{self, bf16_to_f32, f32_to_bf16};
-use surgscene::model::kernels::{conv_direct, conv_pooled, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc, Residual};
+use surgscene::model::kernels::{conv_direct, conv_pooled, conv_winograd, conv_smoothed, pool, Bf16Map, Bf16Outputs, ConvWeights, DepthwiseWeights, Epilogue, PaddedNhwc, Residual};
 
 const TOL: f32 = 1e-4;
 
@@ -200,6 +200,52 @@ fn conv_matches_candle_conv2d_with_fused_epilogue() {
     check_conv_cases(&cases, |t| t.clone(), TOL, false);
 }
 
+/// F(2×2, 3×3) (`conv_winograd`) against candle's conv2d and against the direct kernel on the
+/// same operands, every epilogue: within 1e-5 of the largest value of the direct kernel's
+/// output (only the order of the sums differs), 1e-4 of candle's. Blocks of 14 tiles that end
+/// mid-image and past the last tile, batches, 16 to 512 input channels, ranges of one pair of
+/// output tiles (256 channels of 512 inputs); odd maps stay on the direct kernel.
+#[test]
+fn winograd_conv_matches_the_direct_kernel_and_candle() {
+    let cases = [
+        Case { batch: 1, cin: 16, cout: 32, h: 2, w: 2, k: 3, stride: 1, pad: 1 },
+        Case { batch: 2, cin: 64, cout: 64, h: 10, w: 16, k: 3, stride: 1, pad: 1 },
+        Case { batch: 3, cin: 32, cout: 96, h: 8, w: 6, k: 3, stride: 1, pad: 1 },
+        Case { batch: 1, cin: 128, cout: 128, h: 28, w: 28, k: 3, stride: 1, pad: 1 },
+        Case { batch: 2, cin: 512, cout: 256, h: 4, w: 6, k: 3, stride: 1, pad: 1 },
+        // Odd sizes: the direct kernel.
+        Case { batch: 1, cin: 32, cout: 32, h: 7, w: 8, k: 3, stride: 1, pad: 1 },
+    ];
+    for c in &cases {
+        let (x, wt, bias, conv, res) = case_tensors(c, |t| t.clone());
+        let fast = ConvWeights::from_oihw(&wt, Some(&bias), c.stride, c.pad).unwrap();
+        let mut direct = fast.clone();
+        direct.disable_winograd();
+        for in_pad in [1, 2] {
+            let xin = PaddedNhwc::from_nchw(&x, in_pad).unwrap();
+            let even = c.h % 2 == 0 && c.w % 2 == 0;
+            assert_eq!(fast.uses_winograd(&xin), conv_winograd::available() && even, "{c:?}: which kernel runs");
+            assert!(!direct.uses_winograd(&xin));
+            for (relu, with_res, out_pad) in EPILOGUES {
+                let resp = PaddedNhwc::from_nchw(&res, out_pad).unwrap();
+                let ep = Epilogue { residual: with_res.then_some(Residual::F32(&resp)), relu };
+                let got = fast.forward(&xin, ep, out_pad).unwrap();
+                let by_direct = direct.forward(&xin, ep, out_pad).unwrap();
+                assert_eq!((got.h, got.w, got.c, got.pad), (c.h, c.w, c.cout, out_pad));
+                assert_eq!(border_max(&got), 0.0, "{c:?}: non-zero border");
+                let got = got.to_nchw(&cpu()).unwrap();
+                let d_direct = rel_diff(&got, &by_direct.to_nchw(&cpu()).unwrap());
+                assert!(d_direct <= 1e-5, "{c:?} (relu {relu}, residual {with_res}, out_pad {out_pad}, in_pad {in_pad}): {d_direct} from the direct kernel");
+                if !fast.uses_winograd(&xin) {
+                    assert_eq!(d_direct, 0.0, "{c:?}: an odd map runs the direct kernel itself");
+                }
+                let d = rel_diff(&got, &reference_epilogue(&conv, &bias, &res, with_res, relu));
+                assert!(d <= TOL, "{c:?} (relu {relu}, residual {with_res}, out_pad {out_pad}): {d} from candle");
+            }
+        }
+    }
+}
+
 #[test]
 fn conv_without_bias_and_shape_errors() {
     let x = rand(&[1, 16, 6, 6]);
@@ -335,6 +381,15 @@ fn fast_extractor_matches_candle_for_both_variants() {
         assert_eq!(fast.dims(), [3, 8 * base]);
         let d = rel_diff(&fast, &plain);
         assert!(d <= TOL, "{variant:?} base {base}: fast vs candle {d}");
+        // Without Winograd (`SURGSCENE_CONV=direct`): every f32 conv on the direct kernel.
+        model.extractor.set_conv_backend(ConvBackend::Direct).unwrap();
+        assert_eq!(model.extractor.conv_backend(), ConvBackend::Direct);
+        let direct = model.extractor.features(&input, &boxes, (160, 128), false).unwrap();
+        let d = rel_diff(&direct, &plain);
+        assert!(d <= TOL, "{variant:?} base {base}: direct vs candle {d}");
+        if conv_winograd::available() && base == 16 {
+            assert!(direct.flatten_all().unwrap().to_vec1::<f32>().unwrap() != fast.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "{variant:?}: Winograd ran somewhere");
+        }
         // Train mode never takes the fast path (it needs autograd): same as before switching back.
         model.extractor.set_conv_backend(ConvBackend::Fast).unwrap();
         let t1 = model.extractor.features(&input, &boxes, (160, 128), true).unwrap();
@@ -653,7 +708,10 @@ fn smoothed_f32_unit_equals_conv_then_depthwise() {
     for c in SMOOTHED_CASES.into_iter().chain(unit_widths) {
         let name = format!("{c:?}");
         let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), 1).unwrap();
-        let conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), None, c.stride, c.pad).unwrap();
+        let mut conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), None, c.stride, c.pad).unwrap();
+        // The bands run the direct kernel: the two passes of the same kernel are the reference
+        // (the model takes the bands only where F(2×2, 3×3) does not run, `f32_bands_pay`).
+        conv.disable_winograd();
         let dw = DepthwiseWeights::from_kernel(&rand(&[c.cout, 1, 3, 3]), &rand(&[c.cout])).unwrap();
         if !conv.is_direct() {
             let e = conv_smoothed::forward_smoothed(&conv, &dw, &x, Epilogue::default(), 1, Bf16Outputs::F32).err().expect("no direct kernel").to_string();

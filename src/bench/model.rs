@@ -418,7 +418,7 @@ pub fn render_text(r: &ModelBenchReport) -> String {
     s += &format!("\nframes/s: {:.2} (1000 / mean total)\n", r.frames_per_s);
     let pct = |v: Option<f64>| v.map(|x| format!("{:.1}%", 100.0 * x)).unwrap_or_else(|| "not measured".into());
     s += &format!(
-        "extractor: {:.2} GMAC = {:.2} GFLOP per frame, {:.1} GFLOP/s at p50 = {} of the fp32 FMA peak, {} of candle matmul, {} of the AMX bf16 peak\n",
+        "extractor: {:.2} GMAC = {:.2} GFLOP per frame (as a direct conv counts them), {:.1} GFLOP/s at p50 = {} of the fp32 FMA peak, {} of candle matmul, {} of the AMX bf16 peak (f32 runs 3x3/1 convs as Winograd F(2x2,3x3): an effective rate)\n",
         r.extractor.gmac,
         r.extractor.gflop,
         r.extractor.gflops,

@@ -201,15 +201,18 @@ pub struct FastResNet18 {
     stem: FastUnit,
     blocks: Vec<FastBlock>,
     precision: Precision,
+    /// Whether the f32 3×3/1 convs may run as F(2×2, 3×3) (`kernels::conv_winograd`); off
+    /// only to compare with the direct kernel (`SURGSCENE_CONV=direct`).
+    winograd: bool,
 }
 
 impl FastResNet18 {
     pub fn from_cifar(net: &CifarResNet18) -> Result<Self> {
-        Ok(Self { stem_kind: Stem::Cifar, stem: FastUnit::new(&net.stem)?, blocks: Self::blocks(&net.blocks)?, precision: Precision::F32 })
+        Ok(Self { stem_kind: Stem::Cifar, stem: FastUnit::new(&net.stem)?, blocks: Self::blocks(&net.blocks)?, precision: Precision::F32, winograd: true })
     }
 
     pub fn from_imagenet(net: &ImageNetResNet18) -> Result<Self> {
-        Ok(Self { stem_kind: Stem::ImageNet, stem: FastUnit::new(&net.stem)?, blocks: Self::blocks(&net.blocks)?, precision: Precision::F32 })
+        Ok(Self { stem_kind: Stem::ImageNet, stem: FastUnit::new(&net.stem)?, blocks: Self::blocks(&net.blocks)?, precision: Precision::F32, winograd: true })
     }
 
     fn blocks(blocks: &[BasicBlock]) -> Result<Vec<FastBlock>> {
@@ -229,7 +232,26 @@ impl FastResNet18 {
         } else {
             self.precision = p;
         }
+        // Back in f32 the convs transformed their weights again; keep the choice of `set_winograd`.
+        self.set_winograd(self.winograd);
         result
+    }
+
+    /// Whether the f32 3×3/1 convs run as F(2×2, 3×3) (the default) or on the direct kernel.
+    /// bf16 convs are not affected.
+    pub fn set_winograd(&mut self, on: bool) {
+        self.winograd = on;
+        for u in self.units_mut() {
+            if on {
+                u.conv.enable_winograd();
+            } else {
+                u.conv.disable_winograd();
+            }
+        }
+    }
+
+    pub fn winograd(&self) -> bool {
+        self.winograd
     }
 
     pub fn precision(&self) -> Precision {

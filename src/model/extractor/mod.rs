@@ -27,8 +27,11 @@ pub enum Extractor {
 /// Which convolution code runs the folded (inference) extractor on the CPU.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ConvBackend {
-    /// Our NHWC GEMM kernels (the default).
+    /// Our NHWC kernels (the default): f32 3×3/1 convs as Winograd F(2×2, 3×3), the other
+    /// f32 convs on the direct AVX-512 kernel (or GEMM), bf16 on AMX.
     Fast,
+    /// The same kernels without Winograd: every f32 conv direct (to compare the two).
+    Direct,
     /// candle's conv2d on NCHW tensors: the reference, and the path on other devices.
     Candle,
 }
@@ -37,10 +40,17 @@ impl ConvBackend {
     /// The environment variable that picks the backend at load time.
     pub const ENV: &'static str = "SURGSCENE_CONV";
 
-    /// `SURGSCENE_CONV=candle` picks candle's conv2d; unset or `fast` our kernels; anything
-    /// else is an error (`model::env_picks_fast`).
+    /// `SURGSCENE_CONV=candle` picks candle's conv2d, `direct` our kernels without Winograd;
+    /// unset or `fast` our kernels; anything else is an error, so a typo does not silently
+    /// measure the wrong path.
     pub fn from_env() -> Result<Self> {
-        Ok(if crate::model::env_picks_fast(Self::ENV)? { ConvBackend::Fast } else { ConvBackend::Candle })
+        match std::env::var(Self::ENV) {
+            Ok(v) if v.trim().eq_ignore_ascii_case("direct") => Ok(ConvBackend::Direct),
+            Ok(v) if !v.trim().is_empty() && !["fast", "candle"].contains(&v.trim().to_ascii_lowercase().as_str()) => {
+                candle_core::bail!("{}={v:?}: expected \"fast\", \"direct\" or \"candle\"", Self::ENV)
+            }
+            _ => Ok(if crate::model::env_picks_fast(Self::ENV)? { ConvBackend::Fast } else { ConvBackend::Candle }),
+        }
     }
 }
 
@@ -113,16 +123,19 @@ impl Extractor {
         match self {
             Extractor::Crop { net, fast, .. } => {
                 *fast = match backend {
-                    ConvBackend::Fast if on_cpu(&net.stem)? => Some(fast_resnet::FastResNet18::from_cifar(net)?),
+                    ConvBackend::Fast | ConvBackend::Direct if on_cpu(&net.stem)? => Some(fast_resnet::FastResNet18::from_cifar(net)?),
                     _ => None,
                 };
             }
             Extractor::Frame { net, fast, .. } => {
                 *fast = match backend {
-                    ConvBackend::Fast if on_cpu(&net.stem)? => Some(fast_resnet::FastResNet18::from_imagenet(net)?),
+                    ConvBackend::Fast | ConvBackend::Direct if on_cpu(&net.stem)? => Some(fast_resnet::FastResNet18::from_imagenet(net)?),
                     _ => None,
                 };
             }
+        }
+        if let (Extractor::Crop { fast: Some(f), .. } | Extractor::Frame { fast: Some(f), .. }, ConvBackend::Direct) = (self, backend) {
+            f.set_winograd(false);
         }
         Ok(())
     }
@@ -130,7 +143,13 @@ impl Extractor {
     /// The backend eval-mode forwards use now.
     pub fn conv_backend(&self) -> ConvBackend {
         match self {
-            Extractor::Crop { fast: Some(_), .. } | Extractor::Frame { fast: Some(_), .. } => ConvBackend::Fast,
+            Extractor::Crop { fast: Some(f), .. } | Extractor::Frame { fast: Some(f), .. } => {
+                if f.winograd() {
+                    ConvBackend::Fast
+                } else {
+                    ConvBackend::Direct
+                }
+            }
             _ => ConvBackend::Candle,
         }
     }

@@ -36,6 +36,9 @@ pub struct ConvWeights {
     /// The same weights as the direct f32 kernel's panels, where it runs this conv (see
     /// `conv_direct`); `None`: the GEMM path below.
     pub(super) direct: Option<super::conv_direct::F32Panels>,
+    /// The same weights transformed for F(2×2, 3×3), where that runs this conv (3×3/1 convs,
+    /// see `conv_winograd`); `None`: the direct kernel or the GEMM.
+    pub(super) winograd: Option<super::conv_winograd::WinogradWeights>,
     pub cin: usize,
     pub cout: usize,
     pub k: usize,
@@ -127,8 +130,9 @@ impl ConvWeights {
             }
             None => None,
         };
-        let mut conv = Self { w, bias, bf16: None, direct: None, cin, cout, k, stride, padding };
+        let mut conv = Self { w, bias, bf16: None, direct: None, winograd: None, cin, cout, k, stride, padding };
         conv.direct = conv.pack_direct();
+        conv.winograd = conv.pack_winograd();
         Ok(conv)
     }
 
@@ -166,6 +170,7 @@ impl ConvWeights {
     /// AVX-512. (`enable_bf16` frees them too: a bf16 conv runs on its tiles.)
     pub fn disable_direct(&mut self) {
         self.direct = None;
+        self.winograd = None;
     }
 
     /// [`forward`](Self::forward) through the `gemm` crate: where the direct kernel cannot run
@@ -178,6 +183,9 @@ impl ConvWeights {
     fn forward_on(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize, direct: Option<&super::conv_direct::F32Panels>) -> Result<PaddedNhwc> {
         let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
         let residual = ep.residual.map(|r| r.f32("fast conv")).transpose()?;
+        if let Some(u) = self.winograd.as_ref().filter(|_| direct.is_some() && self.uses_winograd(x)) {
+            return Ok(self.forward_winograd(u, x, residual, ep.relu, out_pad));
+        }
         if let Some(panels) = direct {
             return Ok(self.forward_direct(panels, x, residual, ep.relu, (oh, ow), out_pad));
         }

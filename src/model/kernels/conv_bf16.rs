@@ -268,6 +268,7 @@ impl ConvWeights {
         // In bf16 this conv runs on the tiles: the f32 panels would only hold memory (an f32
         // `forward` still works, on the GEMM path).
         self.direct = None;
+        self.winograd = None;
         Ok(())
     }
 
@@ -276,6 +277,9 @@ impl ConvWeights {
         self.bf16 = None;
         if self.direct.is_none() {
             self.direct = self.pack_direct();
+        }
+        if self.winograd.is_none() {
+            self.winograd = self.pack_winograd();
         }
     }
 

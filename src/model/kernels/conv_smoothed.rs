@@ -54,7 +54,7 @@ pub fn f32_bands_pay(conv: &ConvWeights, x: &PaddedNhwc) -> bool {
     let Ok((oh, ow)) = conv.out_size(x.h, x.w) else { return false };
     let map_bytes = x.batch * (oh + 2) * (ow + 2) * conv.cout * 4;
     let weight_bytes = conv.k * conv.k * conv.cin * conv.cout * 4;
-    conv.is_direct() && map_bytes >= 32 << 20 && weight_bytes <= 1 << 20
+    conv.is_direct() && !conv.uses_winograd(x) && map_bytes >= 32 << 20 && weight_bytes <= 1 << 20
 }
 
 /// [`forward_bf16_smoothed`] in f32, on the direct kernel: the same values as `conv.forward`

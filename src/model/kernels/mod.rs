@@ -12,6 +12,7 @@ pub(crate) mod buffers;
 pub mod conv;
 pub mod conv_bf16;
 pub mod conv_direct;
+pub mod conv_winograd;
 #[cfg(target_arch = "x86_64")]
 mod conv_direct_asm;
 pub mod conv_pooled;

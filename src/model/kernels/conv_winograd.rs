@@ -1,0 +1,384 @@
+//! f32 3×3 stride-1 convolution by Winograd's minimal filtering F(2×2, 3×3): the f32 path of
+//! every 3×3/1 conv of both trunks where the CPU has AVX-512 (≈ 88 % of the paper crop
+//! variant's multiply-adds), the direct kernel (`conv_direct`) for every other conv.
+//!
+//! Why: the direct kernel already runs at ≈ 76 % of the FMA loop's rate (docs/PERFORMANCE.md,
+//! log entries 54–59), so no register blocking can take much more off it. F(2×2, 3×3) computes
+//! each 2×2 block of output pixels from a 4×4 block of input with 16 products per (input,
+//! output) channel pair instead of 36: 2.25× fewer multiply-adds, paid with two small
+//! transforms of additions.
+//!
+//! - **Weights**, once, at load: `U = G·g·Gᵀ` per (output, input) channel, in f64 rounded
+//!   once to f32, as 16 panels `[Cin][16]` per 16 output channels — the direct kernel's panel
+//!   layout, so its assembly unit (`conv_direct_asm`, 14 pixels × 32 channels) runs the
+//!   products unchanged: "pixels" are now 14 tiles, the K steps their input channels.
+//! - **Per block of 14 tiles** (consecutive in the flat order of all images' tiles), on one
+//!   thread: the input transform `V = Bᵀ·d·B` for every input channel into a per-thread
+//!   scratch (`[16][14][Cin]`, ≤ 460 KB at 512 channels, in L2); then for each pair of
+//!   16-channel output tiles, the 16 products `M_ξ = V_ξ·U_ξ` in registers (kept in a
+//!   28 KB stack block) and the output transform `Y = Aᵀ·M·A` with the bias, residual and ReLU
+//!   applied on the way out — the output is written once.
+//! - **Tasks** take a range of blocks × a range of output-channel pairs whose `U` (16·Cin·32
+//!   values per pair) fits in half of L2, so the range's weights stay in L2 while its blocks
+//!   pass; a range of fewer channels re-does the block's input transform (≈ 3 % of the block's
+//!   work per re-do at 256 channels, 6 % at 512).
+//!
+//! Arithmetic: the transforms have coefficients 0, ±1 (and ±½ in `G`, exact in binary), so the
+//! only change from the direct conv is the order of the sums; the results differ from it by a
+//! few units in the last place of the largest values (`tests/fast_kernels.rs` bounds it at 1e-5
+//! relative; the model's 1e-4 parity is kept). F(4×4, 3×3) would save more (4×) but its
+//! transforms' coefficients (up to 8) cost accuracy, and the 2×2 tiles fit every even map.
+//! Only even-sized maps run here (all of both trunks' maps at their usual sizes); an odd one
+//! stays on the direct kernel.
+
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+use super::buffers::with_scratch;
+use super::conv::{ConvWeights, SendPtr};
+#[cfg(target_arch = "x86_64")]
+use super::conv_direct_asm::k_steps_14x32;
+use super::nhwc::PaddedNhwc;
+
+/// Output channels per panel and per vector.
+const N_TILE: usize = 16;
+/// Tiles per block: the rows of the direct kernel's 14-pixel unit.
+const BLOCK_TILES: usize = 14;
+/// Transformed values per tile (4×4).
+const XI: usize = 16;
+/// A task's weights up to this size stay in L2 while its blocks pass (half of a Sapphire
+/// Rapids core's 2 MB, beside the block's transformed input).
+const RANGE_WEIGHT_BYTES: usize = 1 << 20;
+
+/// The transformed weights: per 16 output channels, 16 panels (one per ξ = 4i + j of the 4×4
+/// tile) of `[Cin][16]`, each row one 64-byte line.
+#[derive(Debug)]
+pub struct WinogradWeights {
+    buf: Vec<f32>,
+    /// Values skipped at the front of `buf` to reach a 64-byte boundary.
+    start: usize,
+    cin: usize,
+    cout: usize,
+}
+
+impl Clone for WinogradWeights {
+    /// A copy finds its own 64-byte boundary (the panels' aligned loads need it).
+    fn clone(&self) -> Self {
+        let len = self.buf.len() - N_TILE;
+        let (mut buf, start) = aligned(len);
+        buf[start..start + len].copy_from_slice(&self.buf[self.start..self.start + len]);
+        Self { buf, start, cin: self.cin, cout: self.cout }
+    }
+}
+
+/// Zeros for `len` values from a 64-byte boundary: the buffer and the boundary's index.
+fn aligned(len: usize) -> (Vec<f32>, usize) {
+    let buf = vec![0f32; len + N_TILE];
+    let start = buf.as_ptr().align_offset(64);
+    assert!(start < N_TILE, "f32 buffers are 4-byte aligned");
+    (buf, start)
+}
+
+/// `G·g·Gᵀ` for one 3×3 kernel `g[ky][kx]`, in f64: `G = [[1, 0, 0], [½, ½, ½], [½, −½, ½],
+/// [0, 0, 1]]`.
+fn transform_kernel(g: [[f64; 3]; 3]) -> [[f64; 4]; 4] {
+    let col = |v: [f64; 3]| [v[0], (v[0] + v[1] + v[2]) / 2.0, (v[0] - v[1] + v[2]) / 2.0, v[2]];
+    // Rows first: t[ky] = G·g[ky] over kx; then columns over ky.
+    let t: [[f64; 4]; 3] = std::array::from_fn(|ky| col(g[ky]));
+    let mut u = [[0.0; 4]; 4];
+    for j in 0..4 {
+        let c = col([t[0][j], t[1][j], t[2][j]]);
+        for i in 0..4 {
+            u[i][j] = c[i];
+        }
+    }
+    u
+}
+
+impl WinogradWeights {
+    /// From the `[3·3·Cin, Cout]` row-major weights of `ConvWeights` (K ordered ky, kx, ci).
+    fn pack(w: &[f32], cin: usize, cout: usize) -> Self {
+        let n_tiles = cout / N_TILE;
+        let (mut buf, start) = aligned(n_tiles * XI * cin * N_TILE);
+        let out = &mut buf[start..];
+        for ci in 0..cin {
+            for co in 0..cout {
+                let g: [[f64; 3]; 3] = std::array::from_fn(|ky| std::array::from_fn(|kx| w[((ky * 3 + kx) * cin + ci) * cout + co] as f64));
+                let u = transform_kernel(g);
+                for (xi, &v) in u.iter().flatten().enumerate() {
+                    out[((co / N_TILE * XI + xi) * cin + ci) * N_TILE + co % N_TILE] = v as f32;
+                }
+            }
+        }
+        Self { buf, start, cin, cout }
+    }
+
+    /// Panel ξ of the 16 output channels `nt`.
+    fn panel(&self, nt: usize, xi: usize) -> *const f32 {
+        self.buf[self.start + (nt * XI + xi) * self.cin * N_TILE..].as_ptr()
+    }
+}
+
+/// Whether this CPU runs the Winograd conv (its products are the direct kernel's AVX-512 unit).
+pub fn available() -> bool {
+    super::conv_direct::available()
+}
+
+impl ConvWeights {
+    /// The transformed weights, where this conv can run as F(2×2, 3×3): 3×3, stride 1,
+    /// padding 1, input channels a multiple of 16 and output channels of 32, AVX-512.
+    pub(super) fn pack_winograd(&self) -> Option<WinogradWeights> {
+        let shape = self.k == 3 && self.stride == 1 && self.padding == 1 && self.cin % N_TILE == 0 && self.cout % (2 * N_TILE) == 0;
+        (shape && available()).then(|| WinogradWeights::pack(&self.w, self.cin, self.cout))
+    }
+
+    /// Whether `forward` runs this conv on `x` as F(2×2, 3×3): weights transformed and an even
+    /// map (the tiles cover it exactly).
+    pub fn uses_winograd(&self, x: &PaddedNhwc) -> bool {
+        self.winograd.is_some() && x.h % 2 == 0 && x.w % 2 == 0 && x.pad >= 1 && x.h > 0 && x.w > 0
+    }
+
+    /// Back to the direct kernel for `forward` on every map (frees the transformed weights):
+    /// for comparing the two. `disable_bf16` and `enable_winograd` transform them again.
+    pub fn disable_winograd(&mut self) {
+        self.winograd = None;
+    }
+
+    /// F(2×2, 3×3) again where this conv can run it, unless it computes in bf16.
+    pub fn enable_winograd(&mut self) {
+        if self.winograd.is_none() && self.bf16.is_none() {
+            self.winograd = self.pack_winograd();
+        }
+    }
+
+    /// `act(conv(x) + bias + residual)` as F(2×2, 3×3) into a new map with `out_pad` zero
+    /// border pixels; `uses_winograd(x)` and the geometry checked by the caller.
+    pub(super) fn forward_winograd(&self, u: &WinogradWeights, x: &PaddedNhwc, residual: Option<&PaddedNhwc>, relu: bool, out_pad: usize) -> PaddedNhwc {
+        let (oh, ow, cout) = (x.h, x.w, self.cout);
+        let mut out = PaddedNhwc::unfilled(x.batch, oh, ow, cout, out_pad);
+        let job = Job {
+            u,
+            x,
+            residual,
+            bias: self.bias.as_deref(),
+            relu,
+            dst: SendPtr(out.ptr()),
+            out_pad,
+            tiles_x: ow / 2,
+            tiles_per_image: (oh / 2) * (ow / 2),
+        };
+        let tiles = x.batch * job.tiles_per_image;
+        let blocks = tiles.div_ceil(BLOCK_TILES);
+        let pairs = cout / (2 * N_TILE);
+        let pair_bytes = XI * self.cin * 2 * N_TILE * 4;
+        let pairs_per_range = (RANGE_WEIGHT_BYTES / pair_bytes).clamp(1, pairs);
+        let ranges = pairs.div_ceil(pairs_per_range);
+        // At least four tasks per thread, where the blocks allow.
+        let want = 4 * rayon::current_num_threads().max(1);
+        let groups = want.div_ceil(ranges).clamp(1, blocks);
+        let per_group = blocks.div_ceil(groups);
+        let tasks: Vec<(std::ops::Range<usize>, std::ops::Range<usize>)> = (0..ranges)
+            .flat_map(|r| {
+                let pr = r * pairs_per_range..((r + 1) * pairs_per_range).min(pairs);
+                (0..blocks).step_by(per_group).map(move |b0| (pr.clone(), b0..(b0 + per_group).min(blocks)))
+            })
+            .collect();
+        tasks.into_par_iter().for_each(|(pr, br)| {
+            with_scratch(XI * BLOCK_TILES * self.cin, |v| {
+                for block in br {
+                    let t0 = block * BLOCK_TILES;
+                    let n = BLOCK_TILES.min(tiles - t0);
+                    // SAFETY: `available()` (the weights exist); the tiles t0..t0+n are inside
+                    // the maps (even sizes, border ≥ 1); this task alone writes their channels
+                    // of pairs `pr` (tasks split blocks × pairs).
+                    unsafe {
+                        job.transform_input(t0, n, v);
+                        for pair in pr.clone() {
+                            job.products_and_output(t0, n, pair, v);
+                        }
+                    }
+                }
+            })
+        });
+        // SAFETY: the blocks cover every tile, and the pairs every output channel of each tile's
+        // four pixels: every interior value is written.
+        unsafe { PaddedNhwc::assume_filled(out, x.batch, oh, ow, cout, out_pad) }
+    }
+}
+
+/// One Winograd conv's operands, shared by its tasks.
+struct Job<'a> {
+    u: &'a WinogradWeights,
+    x: &'a PaddedNhwc,
+    residual: Option<&'a PaddedNhwc>,
+    bias: Option<&'a [f32]>,
+    relu: bool,
+    dst: SendPtr,
+    out_pad: usize,
+    tiles_x: usize,
+    tiles_per_image: usize,
+}
+
+// SAFETY: `dst` is only written through disjoint pixels/channels by the tasks.
+unsafe impl Sync for Job<'_> {}
+
+impl Job<'_> {
+    /// Tile `t` of the flat order: (image, first output row, first output column).
+    fn tile(&self, t: usize) -> (usize, usize, usize) {
+        let (b, r) = (t / self.tiles_per_image, t % self.tiles_per_image);
+        (b, 2 * (r / self.tiles_x), 2 * (r % self.tiles_x))
+    }
+
+    /// `V = Bᵀ·d·B` of tiles `t0..t0 + n` into `v` (`[16][14][Cin]`), `Bᵀ = [[1, 0, −1, 0],
+    /// [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]`, 16 channels at a time.
+    ///
+    /// # Safety
+    /// AVX-512F; the tiles lie in the map (even size, border ≥ 1); `v` holds 16·14·Cin values.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn transform_input(&self, t0: usize, n: usize, v: &mut [f32]) {
+        use std::arch::x86_64::*;
+        let (x, cin) = (self.x, self.u.cin);
+        debug_assert!(v.len() >= XI * BLOCK_TILES * cin);
+        let (src, dst) = (x.data.as_ptr(), v.as_mut_ptr());
+        for p in 0..BLOCK_TILES {
+            if p >= n {
+                // The block's last tiles beyond the map: zeros, so their (discarded) products
+                // stay finite.
+                for xi in 0..XI {
+                    v[(xi * BLOCK_TILES + p) * cin..][..cin].fill(0.0);
+                }
+                continue;
+            }
+            let (b, oy, ox) = self.tile(t0 + p);
+            // The tile's input: padded rows oy − 1 + pad .. + 4, columns likewise.
+            let o = x.offset(b, oy + x.pad - 1, ox + x.pad - 1);
+            let (row, col) = (x.wp() * cin, cin);
+            for c in (0..cin).step_by(N_TILE) {
+                // SAFETY: the 4×4 input pixels of this tile are inside the padded map; `v`'s
+                // bounds (above).
+                unsafe {
+                    let d: [[__m512; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| _mm512_loadu_ps(src.add(o + i * row + j * col + c))));
+                    // t = Bᵀ·d (over rows), then V = t·B (over columns).
+                    let t: [[__m512; 4]; 4] = std::array::from_fn(|j| {
+                        let (d0, d1, d2, d3) = (d[0][j], d[1][j], d[2][j], d[3][j]);
+                        [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
+                    });
+                    for i in 0..4 {
+                        let (t0, t1, t2, t3) = (t[0][i], t[1][i], t[2][i], t[3][i]);
+                        let row_i = [_mm512_sub_ps(t0, t2), _mm512_add_ps(t1, t2), _mm512_sub_ps(t2, t1), _mm512_sub_ps(t1, t3)];
+                        for (j, val) in row_i.into_iter().enumerate() {
+                            _mm512_storeu_ps(dst.add(((4 * i + j) * BLOCK_TILES + p) * cin + c), val);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The 16 products of output-channel pair `pair` for the block in `v`, then `Y = Aᵀ·M·A`
+    /// (`Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]`) with bias, residual and ReLU to the output.
+    ///
+    /// # Safety
+    /// As `transform_input`, after it ran for this block; this task alone writes these
+    /// channels of these tiles.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn products_and_output(&self, t0: usize, n: usize, pair: usize, v: &[f32]) {
+        use std::arch::x86_64::*;
+        let cin = self.u.cin;
+        let (nt0, nt1) = (2 * pair, 2 * pair + 1);
+        let mut m = [[_mm512_setzero_ps(); 2 * BLOCK_TILES]; XI];
+        for (xi, acc) in m.iter_mut().enumerate() {
+            // SAFETY: `v`'s block ξ is 14 runs of `cin` values, `cin * 4` bytes apart; the
+            // panels hold `cin` 64-byte aligned rows.
+            unsafe { k_steps_14x32(acc, v.as_ptr().add(xi * BLOCK_TILES * cin), cin * 4, self.u.panel(nt0, xi), self.u.panel(nt1, xi), cin) };
+        }
+        let (out, cout) = (self.dst, self.u.cout);
+        let zero = _mm512_setzero_ps();
+        let (owp, ohp) = (self.x.w + 2 * self.out_pad, self.x.h + 2 * self.out_pad);
+        for p in 0..n {
+            let (b, oy, ox) = self.tile(t0 + p);
+            for half in 0..2 {
+                let ch = (2 * pair + half) * N_TILE;
+                let mv = |i: usize, j: usize| m[4 * i + j][2 * p + half];
+                // s = Aᵀ·M (over rows i), then Y = s·A (over columns j).
+                let s: [[__m512; 4]; 2] = [
+                    std::array::from_fn(|j| _mm512_add_ps(_mm512_add_ps(mv(0, j), mv(1, j)), mv(2, j))),
+                    std::array::from_fn(|j| _mm512_sub_ps(_mm512_sub_ps(mv(1, j), mv(2, j)), mv(3, j))),
+                ];
+                let bias = self.bias.map(|b| _mm512_loadu_ps(b[ch..].as_ptr()));
+                for (i, s_i) in s.iter().enumerate() {
+                    let y = [_mm512_add_ps(_mm512_add_ps(s_i[0], s_i[1]), s_i[2]), _mm512_sub_ps(_mm512_sub_ps(s_i[1], s_i[2]), s_i[3])];
+                    for (j, mut y) in y.into_iter().enumerate() {
+                        let at = ((b * ohp + oy + i + self.out_pad) * owp + ox + j + self.out_pad) * cout + ch;
+                        // SAFETY: pixel (b, oy + i, ox + j) is interior (even map); its
+                        // channels `ch..ch + 16` are this task's; the residual has the
+                        // output's geometry (`check_output`).
+                        unsafe {
+                            if let Some(bias) = bias {
+                                y = _mm512_add_ps(y, bias);
+                            }
+                            if let Some(r) = self.residual {
+                                y = _mm512_add_ps(y, _mm512_loadu_ps(r.data.as_ptr().add(at)));
+                            }
+                            if self.relu {
+                                y = _mm512_max_ps(y, zero);
+                            }
+                            _mm512_storeu_ps(out.at(at).cast::<MaybeUninit<f32>>().cast(), y);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    unsafe fn transform_input(&self, _: usize, _: usize, _: &mut [f32]) {
+        unreachable!("the Winograd conv runs only where `available()`")
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    unsafe fn products_and_output(&self, _: usize, _: usize, _: usize, _: &[f32]) {
+        unreachable!("the Winograd conv runs only where `available()`")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `G·g·Gᵀ`, then the tile transforms, give the 2×2 outputs of a 3×3 correlation: the
+    /// identity the kernel relies on, checked in f64 on one channel.
+    #[test]
+    fn the_transforms_compute_a_3x3_correlation() {
+        let g: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| (i * 3 + j) as f64 * 0.37 - 1.1));
+        let d: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| ((i * 7 + j * 3) % 5) as f64 - 2.3));
+        let u = transform_kernel(g);
+        let bt = [[1.0, 0.0, -1.0, 0.0], [0.0, 1.0, 1.0, 0.0], [0.0, -1.0, 1.0, 0.0], [0.0, 1.0, 0.0, -1.0]];
+        let at = [[1.0, 1.0, 1.0, 0.0], [0.0, 1.0, -1.0, -1.0]];
+        let mut v = [[0.0; 4]; 4];
+        for i in 0..4 {
+            for j in 0..4 {
+                for a in 0..4 {
+                    for b in 0..4 {
+                        v[i][j] += bt[i][a] * d[a][b] * bt[j][b];
+                    }
+                }
+            }
+        }
+        for oy in 0..2 {
+            for ox in 0..2 {
+                let mut y = 0.0;
+                for i in 0..4 {
+                    for j in 0..4 {
+                        y += at[oy][i] * u[i][j] * v[i][j] * at[ox][j];
+                    }
+                }
+                let direct: f64 = (0..3).flat_map(|ky| (0..3).map(move |kx| (ky, kx))).map(|(ky, kx)| g[ky][kx] * d[oy + ky][ox + kx]).sum();
+                assert!((y - direct).abs() < 1e-12, "output ({oy}, {ox}): {y} vs {direct}");
+            }
+        }
+    }
+}
