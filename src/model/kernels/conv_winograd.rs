@@ -18,10 +18,13 @@
 //!   16-channel output tiles, the 16 products `M_ξ = V_ξ·U_ξ` in registers (kept in a
 //!   28 KB stack block) and the output transform `Y = Aᵀ·M·A` with the bias, residual and ReLU
 //!   applied on the way out — the output is written once.
-//! - **Tasks** take a range of blocks × a range of output-channel pairs whose `U` (16·Cin·32
-//!   values per pair) fits in half of L2, so the range's weights stay in L2 while its blocks
-//!   pass; a range of fewer channels re-does the block's input transform (≈ 3 % of the block's
-//!   work per re-do at 256 channels, 6 % at 512).
+//! - **Tasks** take a range of blocks with every output channel, so each block's input is
+//!   transformed once; only where the blocks are fewer than four per thread do tasks also split
+//!   the output-channel pairs (each range re-doing its blocks' transform). A first version kept
+//!   each task's `U` within 1 MB so it would stay in L2 (at 512 channels, one pair: the
+//!   transform re-done 16 times, 37 % of the conv's cycles); streaming all of `U` from L3 for
+//!   every block was faster: 512 → 512 on 28² 9.3 → 6.8 ms, 256 → 256 on 56² 6.8 → 6.2
+//!   (docs/PERFORMANCE.md, log entry 63).
 //!
 //! Arithmetic: the transforms have coefficients 0, ±1 (and ±½ in `G`, exact in binary), so the
 //! only change from the direct conv is the order of the sums; the results differ from it by a
@@ -47,9 +50,6 @@ const N_TILE: usize = 16;
 const BLOCK_TILES: usize = 14;
 /// Transformed values per tile (4×4).
 const XI: usize = 16;
-/// A task's weights up to this size stay in L2 while its blocks pass (half of a Sapphire
-/// Rapids core's 2 MB, beside the block's transformed input).
-const RANGE_WEIGHT_BYTES: usize = 1 << 20;
 
 /// The transformed weights: per 16 output channels, 16 panels (one per ξ = 4i + j of the 4×4
 /// tile) of `[Cin][16]`, each row one 64-byte line.
@@ -171,12 +171,12 @@ impl ConvWeights {
         let tiles = x.batch * job.tiles_per_image;
         let blocks = tiles.div_ceil(BLOCK_TILES);
         let pairs = cout / (2 * N_TILE);
-        let pair_bytes = XI * self.cin * 2 * N_TILE * 4;
-        let pairs_per_range = (RANGE_WEIGHT_BYTES / pair_bytes).clamp(1, pairs);
-        let ranges = pairs.div_ceil(pairs_per_range);
-        // At least four tasks per thread, where the blocks allow.
+        // At least four tasks per thread: blocks first; where the blocks are fewer, ranges of
+        // output-channel pairs too (each range re-does its blocks' input transform).
         let want = 4 * rayon::current_num_threads().max(1);
-        let groups = want.div_ceil(ranges).clamp(1, blocks);
+        let groups = want.min(blocks);
+        let pairs_per_range = pairs.div_ceil(want.div_ceil(groups).min(pairs));
+        let ranges = pairs.div_ceil(pairs_per_range);
         let per_group = blocks.div_ceil(groups);
         let tasks: Vec<(std::ops::Range<usize>, std::ops::Range<usize>)> = (0..ranges)
             .flat_map(|r| {
