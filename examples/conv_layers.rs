@@ -1,5 +1,6 @@
-//! Per-layer speed of the fast convolutions, f32 (our AVX-512 kernel, `conv_direct`) vs bf16
-//! (AMX), on the shapes of the ImageNet ResNet18 trunk at a given frame size (paper widths):
+//! Per-layer speed of the fast convolutions, f32 (the default: 3×3/1 convs as Winograd F(2×2,
+//! 3×3), `conv_winograd`; the direct AVX-512 kernel, `conv_direct`, beside it, timed in turn) vs
+//! bf16 (AMX), on the shapes of the ImageNet ResNet18 trunk at a given frame size (paper widths):
 //! where the extractor's time goes, layer by layer (issue #8). Random weights; the bf16 column
 //! is the conv alone, the rounding of its input map to bf16 is its own column (the total adds
 //! it, as the trunk does).
@@ -75,8 +76,8 @@ fn main() -> anyhow::Result<()> {
     let layers = if crop { crop_layers } else { frame_layers };
     let stat = if std::env::var("CONV_LAYERS_STAT").is_ok_and(|s| s == "min") { "min" } else { "median" };
     println!("{w}x{h}, {} threads, {stat} of {iters}", rayon::current_num_threads());
-    println!("{:<12} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "layer", "count", "GFLOP", "f32 ms", "bf16 ms", "f32 GF/s", "bf16 GF/s", "round ms");
-    let (mut tot32, mut tot16, mut totg) = (0.0, 0.0, 0.0);
+    println!("{:<12} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "layer", "count", "GFLOP", "f32 ms", "direct ms", "bf16 ms", "f32 GF/s", "bf16 GF/s", "round ms");
+    let (mut tot32, mut totd, mut tot16, mut totg) = (0.0, 0.0, 0.0, 0.0);
     for (name, cin, cout, k, s, p, ih, iw, count) in layers {
         let x = Tensor::randn(0f32, 1f32, (1, cin, ih, iw), &Device::Cpu)?;
         let wt = Tensor::randn(0f32, 0.1f32, (cout, cin, k, k), &Device::Cpu)?;
@@ -86,11 +87,18 @@ fn main() -> anyhow::Result<()> {
         let (oh, ow) = conv.out_size(ih, iw)?;
         let gflop = 2.0 * (oh * ow * cout * cin * k * k) as f64 / 1e9;
         let ep = Epilogue { residual: None, relu: true };
-        let t32 = median((0..iters).map(|_| {
-            let t = Instant::now();
-            std::hint::black_box(conv.forward(&xin, ep, 1).unwrap());
-            t.elapsed().as_secs_f64() * 1e3
-        }).collect());
+        let mut direct = conv.clone();
+        direct.disable_winograd();
+        // f32 and direct in turn, so a drift of the host's speed reaches both.
+        let (mut t32, mut td) = (Vec::new(), Vec::new());
+        for _ in 0..iters {
+            for (conv, times) in [(&conv, &mut t32), (&direct, &mut td)] {
+                let t = Instant::now();
+                std::hint::black_box(conv.forward(&xin, ep, 1).unwrap());
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        let (t32, td) = (median(t32), median(td));
         let mut round_ms = f64::NAN;
         let t16 = if bf16.is_ok() {
             conv.enable_bf16()?;
@@ -108,12 +116,14 @@ fn main() -> anyhow::Result<()> {
         } else {
             f64::NAN
         };
-        println!("{name:<12} {count:>6} {gflop:>9.3} {t32:>9.2} {t16:>9.2} {:>9.1} {:>9.1} {round_ms:>9.2}", gflop / t32 * 1e3, gflop / t16 * 1e3);
+        println!("{name:<12} {count:>6} {gflop:>9.3} {t32:>9.2} {td:>9.2} {t16:>9.2} {:>9.1} {:>9.1} {round_ms:>9.2}", gflop / t32 * 1e3, gflop / t16 * 1e3);
         tot16 += round_ms * count as f64;
         tot32 += t32 * count as f64;
+        totd += td * count as f64;
         tot16 += t16 * count as f64;
         totg += gflop * count as f64;
     }
-    println!("{:<12} {:>6} {totg:>9.3} {tot32:>9.2} {tot16:>9.2} {:>9.1} {:>9.1}", "all convs", "", totg / tot32 * 1e3, totg / tot16 * 1e3);
+    println!("{:<12} {:>6} {totg:>9.3} {tot32:>9.2} {totd:>9.2} {tot16:>9.2} {:>9.1} {:>9.1}", "all convs", "", totg / tot32 * 1e3, totg / tot16 * 1e3);
+    println!("(GFLOP as a direct conv counts them: the f32 column's rate is an effective one where Winograd runs)");
     Ok(())
 }

@@ -1,8 +1,10 @@
 //! The conv weights (`ConvWeights`, shared by every kernel) and NHWC f32 convolution as GEMM
 //! (the `gemm` crate, AVX-512 kernels picked at run time), with the epilogue fused per tile and
 //! the work split into tiles over output pixels so both threads stay busy. Where the CPU has
-//! AVX-512, `forward` runs our own kernel instead (`conv_direct`, 7–10 % faster on the trunk,
-//! log entry 54); this GEMM path is the fallback (`forward_gemm`).
+//! AVX-512, `forward` runs our own kernels instead — Winograd F(2×2, 3×3) for 3×3/1 convs on
+//! even maps (`conv_winograd`, log entry 63), the direct kernel for the rest (`conv_direct`,
+//! 7–10 % faster than this GEMM on the trunk, log entry 54); this GEMM path is the fallback
+//! (`forward_gemm`).
 //!
 //! Two ways to feed the GEMM:
 //! - **3×3, stride 1, padding 1 (most of the FLOPs): no im2col at all.** On the padded NHWC
