@@ -500,11 +500,24 @@ pub(super) fn zero_window_padding(scratch: &mut [f32], (oh, ow, cout): (usize, u
 }
 
 /// The tasks of a banded pass over `rows` output rows of each of `batch` images: `(image, first
-/// row, end row)` strips of at least `min_rows` rows, about four per thread in all, so both
+/// row, end row)` strips, at most ⌈rows / min_rows⌉ per image, about four per thread in all, so both
 /// threads stay busy while each strip's first band is the only one that recomputes a row.
 pub(super) fn strip_tasks(batch: usize, rows: usize, min_rows: usize) -> Vec<(usize, usize, usize)> {
-    let threads = rayon::current_num_threads().max(1);
-    let strips = (4 * threads).div_ceil(batch).min(rows.div_ceil(min_rows)).max(1);
+    strip_tasks_for(batch, rows, min_rows, rayon::current_num_threads().max(1))
+}
+
+/// [`strip_tasks`] for a pool of `threads`.
+fn strip_tasks_for(batch: usize, rows: usize, min_rows: usize, threads: usize) -> Vec<(usize, usize, usize)> {
+    let mut strips = (4 * threads).div_ceil(batch).min(rows.div_ceil(min_rows)).max(1);
+    // Whole rounds of tasks where the count allows: one crop's 112 rows in 7 strips gave one of
+    // two threads 4 of them, and each layer-2 unit took 14 % longer than its work (log entry 64).
+    let total = batch * strips;
+    if total > threads && total % threads != 0 {
+        let fewer = total / threads * threads / batch;
+        if fewer >= 1 && batch * fewer % threads == 0 {
+            strips = fewer;
+        }
+    }
     let per_strip = rows.div_ceil(strips);
     (0..batch).flat_map(|b| (0..rows).step_by(per_strip).map(move |s0| (b, s0, (s0 + per_strip).min(rows)))).collect()
 }
@@ -550,6 +563,29 @@ simd_fn! {
                     d16[k].write(f32_to_bf16(v[k]));
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod strip_tests {
+    use super::strip_tasks_for;
+
+    /// Every row of every image in exactly one strip, at most ⌈rows / min_rows⌉ strips per
+    /// image, and whole rounds of tasks for the pool where the count allows.
+    #[test]
+    fn strips_cover_every_row_once_in_whole_rounds() {
+        for (batch, rows, min_rows, threads, rounds) in [(1, 112, 16, 2, true), (1, 224, 16, 2, true), (3, 224, 16, 2, true), (6, 56, 16, 2, true), (1, 28, 16, 2, true), (1, 20, 16, 2, true), (1, 12, 16, 2, false), (5, 100, 16, 4, true), (1, 7, 16, 2, false)] {
+            let tasks = strip_tasks_for(batch, rows, min_rows, threads);
+            let case = format!("{batch} × {rows} rows, {threads} threads: {tasks:?}");
+            let mut next = vec![0; batch];
+            for &(b, s0, s1) in &tasks {
+                assert!(s0 == next[b] && s1 > s0, "{case}");
+                next[b] = s1;
+            }
+            assert!(next.iter().all(|&n| n == rows), "{case}");
+            assert!(tasks.len() <= batch * rows.div_ceil(min_rows), "{case}: more strips than ⌈rows / min_rows⌉ per image");
+            assert_eq!(tasks.len() % threads == 0, rounds, "{case}");
         }
     }
 }
