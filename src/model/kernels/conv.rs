@@ -167,9 +167,10 @@ impl ConvWeights {
         self.direct.is_some()
     }
 
-    /// Back to the GEMM path for `forward` (frees the direct kernel's panels, until the next
-    /// `disable_bf16`): for comparing the two, and for testing the fallback on a CPU that has
-    /// AVX-512. (`enable_bf16` frees them too: a bf16 conv runs on its tiles.)
+    /// Back to the GEMM path for `forward` (frees the direct kernel's panels and the Winograd
+    /// weights, until the next `disable_bf16`): for comparing the two, and for testing the
+    /// fallback on a CPU that has AVX-512. (`enable_bf16` frees them too: a bf16 conv runs on
+    /// its tiles.)
     pub fn disable_direct(&mut self) {
         self.direct = None;
         self.winograd = None;

@@ -127,7 +127,7 @@ pub fn available() -> bool {
 
 impl ConvWeights {
     /// The transformed weights, where this conv can run as F(2×2, 3×3): 3×3, stride 1,
-    /// padding 1, input channels a multiple of 16 and output channels of 32, AVX-512.
+    /// padding 1, input channels a multiple of 16 and output channels a multiple of 32, AVX-512.
     pub(super) fn pack_winograd(&self) -> Option<WinogradWeights> {
         let shape = self.k == 3 && self.stride == 1 && self.padding == 1 && self.cin % N_TILE == 0 && self.cout % (2 * N_TILE) == 0;
         (shape && available()).then(|| WinogradWeights::pack(&self.w, self.cin, self.cout))
