@@ -213,3 +213,43 @@ mod tests {
         assert!(fresh.len() == n && fresh.iter().all(|&b| b == 5));
     }
 }
+
+/// Packed f32 weights that start on a 64-byte line (the direct and Winograd kernels' aligned
+/// panel loads need it). A copy of a `Vec` lands wherever the allocator puts it, so `Clone`
+/// finds the copy its own boundary.
+#[derive(Debug)]
+pub(crate) struct AlignedF32 {
+    buf: Vec<f32>,
+    /// Values skipped at the front of `buf` to reach the boundary.
+    start: usize,
+    len: usize,
+}
+
+impl AlignedF32 {
+    /// Values per 64-byte line.
+    const LINE: usize = 64 / std::mem::size_of::<f32>();
+
+    /// `len` zeros from a 64-byte boundary.
+    pub(crate) fn zeros(len: usize) -> Self {
+        let buf = vec![0f32; len + Self::LINE];
+        let start = buf.as_ptr().align_offset(64);
+        assert!(start < Self::LINE, "f32 buffers are 4-byte aligned");
+        Self { buf, start, len }
+    }
+
+    pub(crate) fn as_slice(&self) -> &[f32] {
+        &self.buf[self.start..self.start + self.len]
+    }
+
+    pub(crate) fn as_mut_slice(&mut self) -> &mut [f32] {
+        &mut self.buf[self.start..self.start + self.len]
+    }
+}
+
+impl Clone for AlignedF32 {
+    fn clone(&self) -> Self {
+        let mut copy = Self::zeros(self.len);
+        copy.as_mut_slice().copy_from_slice(self.as_slice());
+        copy
+    }
+}

@@ -27,6 +27,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
+use super::buffers::AlignedF32;
 use super::conv::{ConvWeights, SendPtr};
 #[cfg(target_arch = "x86_64")]
 use super::conv_direct_asm::{k_steps_12x32, k_steps_14x32};
@@ -44,55 +45,33 @@ const N_TILE: usize = 16;
 const PANELS_RESIDENT_BYTES: usize = 1 << 20;
 
 /// The weights as one panel per 16 output channels: `[k·k·Cin][16]`, each row one 64-byte line
-/// (the kernel's aligned loads need it: `Clone` re-aligns the copy).
-#[derive(Debug)]
+/// (the kernel's aligned loads need it).
+#[derive(Clone, Debug)]
 pub struct F32Panels {
-    buf: Vec<f32>,
-    /// Values skipped at the front of `buf` to reach a 64-byte boundary.
-    start: usize,
+    buf: AlignedF32,
     /// Rows per panel: k·k·Cin.
     k_len: usize,
 }
 
-/// A copy of a `Vec` lands wherever the allocator puts it: the copy finds its own boundary.
-impl Clone for F32Panels {
-    fn clone(&self) -> Self {
-        let len = self.buf.len() - N_TILE;
-        let (mut buf, start) = Self::aligned(len);
-        buf[start..start + len].copy_from_slice(&self.buf[self.start..self.start + len]);
-        Self { buf, start, k_len: self.k_len }
-    }
-}
-
 impl F32Panels {
-    /// Zeros for `len` values from a 64-byte boundary: the buffer and the boundary's index.
-    fn aligned(len: usize) -> (Vec<f32>, usize) {
-        let buf = vec![0f32; len + N_TILE];
-        let start = buf.as_ptr().align_offset(64);
-        assert!(start < N_TILE, "f32 buffers are 4-byte aligned");
-        (buf, start)
-    }
-
     /// From the `[k·k·Cin, Cout]` row-major weights of `ConvWeights`.
     fn pack(w: &[f32], k_len: usize, cout: usize) -> Self {
         let n_tiles = cout / N_TILE;
-        let len = n_tiles * k_len * N_TILE;
-        let (mut buf, start) = Self::aligned(len);
-        for nt in 0..n_tiles {
-            let panel = &mut buf[start + nt * k_len * N_TILE..][..k_len * N_TILE];
+        let mut buf = AlignedF32::zeros(n_tiles * k_len * N_TILE);
+        for (nt, panel) in buf.as_mut_slice().chunks_exact_mut(k_len * N_TILE).enumerate() {
             for (q, row) in panel.chunks_exact_mut(N_TILE).enumerate() {
                 row.copy_from_slice(&w[q * cout + nt * N_TILE..][..N_TILE]);
             }
         }
-        Self { buf, start, k_len }
+        Self { buf, k_len }
     }
 
     fn panel(&self, nt: usize) -> *const f32 {
-        self.buf[self.start + nt * self.k_len * N_TILE..].as_ptr()
+        self.buf.as_slice()[nt * self.k_len * N_TILE..].as_ptr()
     }
 
     fn bytes(&self) -> usize {
-        (self.buf.len() - N_TILE) * 4
+        self.buf.as_slice().len() * 4
     }
 }
 
@@ -446,7 +425,7 @@ mod tests {
                     assert_eq!(row, &w[q * cout + nt * N_TILE..][..N_TILE], "copy {i}, panel {nt}, row {q}");
                 }
             }
-            keep.push(Vec::with_capacity(copy.buf.len() % 7 + 3));
+            keep.push(Vec::with_capacity(copy.buf.as_slice().len() % 7 + 3));
         }
     }
 }

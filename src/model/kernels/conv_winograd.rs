@@ -38,7 +38,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::buffers::with_scratch;
+use super::buffers::{with_scratch, AlignedF32};
 use super::conv::{ConvWeights, SendPtr};
 #[cfg(target_arch = "x86_64")]
 use super::conv_direct_asm::k_steps_14x32;
@@ -53,31 +53,11 @@ const XI: usize = 16;
 
 /// The transformed weights: per 16 output channels, 16 panels (one per ξ = 4i + j of the 4×4
 /// tile) of `[Cin][16]`, each row one 64-byte line.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct WinogradWeights {
-    buf: Vec<f32>,
-    /// Values skipped at the front of `buf` to reach a 64-byte boundary.
-    start: usize,
+    buf: AlignedF32,
     cin: usize,
     cout: usize,
-}
-
-impl Clone for WinogradWeights {
-    /// A copy finds its own 64-byte boundary (the panels' aligned loads need it).
-    fn clone(&self) -> Self {
-        let len = self.buf.len() - N_TILE;
-        let (mut buf, start) = aligned(len);
-        buf[start..start + len].copy_from_slice(&self.buf[self.start..self.start + len]);
-        Self { buf, start, cin: self.cin, cout: self.cout }
-    }
-}
-
-/// Zeros for `len` values from a 64-byte boundary: the buffer and the boundary's index.
-fn aligned(len: usize) -> (Vec<f32>, usize) {
-    let buf = vec![0f32; len + N_TILE];
-    let start = buf.as_ptr().align_offset(64);
-    assert!(start < N_TILE, "f32 buffers are 4-byte aligned");
-    (buf, start)
 }
 
 /// `G·g·Gᵀ` for one 3×3 kernel `g[ky][kx]`, in f64: `G = [[1, 0, 0], [½, ½, ½], [½, −½, ½],
@@ -100,8 +80,8 @@ impl WinogradWeights {
     /// From the `[3·3·Cin, Cout]` row-major weights of `ConvWeights` (K ordered ky, kx, ci).
     fn pack(w: &[f32], cin: usize, cout: usize) -> Self {
         let n_tiles = cout / N_TILE;
-        let (mut buf, start) = aligned(n_tiles * XI * cin * N_TILE);
-        let out = &mut buf[start..];
+        let mut buf = AlignedF32::zeros(n_tiles * XI * cin * N_TILE);
+        let out = buf.as_mut_slice();
         for ci in 0..cin {
             for co in 0..cout {
                 let g: [[f64; 3]; 3] = std::array::from_fn(|ky| std::array::from_fn(|kx| w[((ky * 3 + kx) * cin + ci) * cout + co] as f64));
@@ -111,12 +91,12 @@ impl WinogradWeights {
                 }
             }
         }
-        Self { buf, start, cin, cout }
+        Self { buf, cin, cout }
     }
 
     /// Panel ξ of the 16 output channels `nt`.
     fn panel(&self, nt: usize, xi: usize) -> *const f32 {
-        self.buf[self.start + (nt * XI + xi) * self.cin * N_TILE..].as_ptr()
+        self.buf.as_slice()[(nt * XI + xi) * self.cin * N_TILE..].as_ptr()
     }
 }
 
