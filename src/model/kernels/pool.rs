@@ -63,6 +63,29 @@ simd_fn! {
     /// registers, written once. `src`: where the three input rows start (at the padded column
     /// left of the first pixel's window) in `x`.
     pub(super) fn max_row(dst: &mut [MaybeUninit<f32>], x: &[f32], src: [usize; 3], c: usize) {
+        if c % 16 == 0 {
+            // Every run is 16 channels: as fixed-size arrays each tap is one vector maximum.
+            // Over runs of run-time length (below) the stem's pool took as long as its conv
+            // (log entry 65).
+            for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
+                for (c0, out) in (0..c).step_by(16).zip(px.chunks_exact_mut(16)) {
+                    let mut m = [f32::NEG_INFINITY; 16];
+                    for &s in &src {
+                        for dx in 0..3 {
+                            let o = s + (2 * ox + dx) * c + c0;
+                            let a: &[f32; 16] = x[o..o + 16].try_into().expect("16 channels");
+                            for i in 0..16 {
+                                m[i] = m[i].max(a[i]);
+                            }
+                        }
+                    }
+                    for (d, v) in out.iter_mut().zip(m) {
+                        d.write(v);
+                    }
+                }
+            }
+            return;
+        }
         for (ox, px) in dst.chunks_exact_mut(c).enumerate() {
             for c0 in (0..c).step_by(16) {
                 let n = (c - c0).min(16);
