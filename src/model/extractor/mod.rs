@@ -44,14 +44,10 @@ impl ConvBackend {
     /// unset or `fast` our kernels; anything else is an error, so a typo does not silently
     /// measure the wrong path.
     pub fn from_env() -> Result<Self> {
-        match std::env::var(Self::ENV) {
-            Ok(v) if v.trim().eq_ignore_ascii_case("direct") => Ok(ConvBackend::Direct),
-            Ok(v) if !v.trim().is_empty() && !["fast", "candle"].contains(&v.trim().to_ascii_lowercase().as_str()) => {
-                candle_core::bail!("{}={v:?}: expected \"fast\", \"direct\" or \"candle\"", Self::ENV)
-            }
-            _ => Ok(if crate::model::env_picks_fast(Self::ENV)? { ConvBackend::Fast } else { ConvBackend::Candle }),
-        }
+        use ConvBackend::*;
+        crate::model::env_choice(Self::ENV, Fast, &[("fast", Fast), ("direct", Direct), ("candle", Candle)])
     }
+
 }
 
 /// An image as a `[1, 3, H, W]` f32 tensor in [0, 1] (RGB, no normalisation: SPEC §9.11).
@@ -134,8 +130,8 @@ impl Extractor {
                 };
             }
         }
-        if let (Extractor::Crop { fast: Some(f), .. } | Extractor::Frame { fast: Some(f), .. }, ConvBackend::Direct) = (self, backend) {
-            f.set_winograd(false);
+        if let Extractor::Crop { fast: Some(f), .. } | Extractor::Frame { fast: Some(f), .. } = self {
+            f.set_winograd(backend != ConvBackend::Direct);
         }
         Ok(())
     }

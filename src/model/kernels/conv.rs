@@ -186,6 +186,8 @@ impl ConvWeights {
     fn forward_on(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize, direct: Option<&super::conv_direct::F32Panels>) -> Result<PaddedNhwc> {
         let (oh, ow) = self.check_output(x.batch, x.h, x.w, x.c, x.pad, ep, out_pad)?;
         let residual = ep.residual.map(|r| r.f32("fast conv")).transpose()?;
+        // Winograd only where the direct kernel would run: `forward_gemm` (no panels) keeps
+        // the GEMM path.
         if let Some(u) = self.winograd.as_ref().filter(|_| direct.is_some() && self.uses_winograd(x)) {
             return Ok(self.forward_winograd(u, x, residual, ep.relu, out_pad));
         }

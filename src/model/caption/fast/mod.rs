@@ -35,9 +35,9 @@ impl CaptionBackend {
     pub const ENV: &'static str = "SURGSCENE_CAPTION";
 
     /// `SURGSCENE_CAPTION=candle` picks the candle modules; unset or `fast` this module;
-    /// anything else is an error (`model::env_picks_fast`).
+    /// anything else is an error (`model::env_choice`).
     pub fn from_env() -> Result<Self> {
-        Ok(if crate::model::env_picks_fast(Self::ENV)? { CaptionBackend::Fast } else { CaptionBackend::Candle })
+        crate::model::env_choice(Self::ENV, CaptionBackend::Fast, &[("fast", CaptionBackend::Fast), ("candle", CaptionBackend::Candle)])
     }
 }
 
