@@ -227,7 +227,9 @@ impl Job<'_> {
                 // The block's last tiles beyond the map: zeros, so their (discarded) products
                 // stay finite.
                 for xi in 0..XI {
-                    v[(xi * BLOCK_TILES + p) * cin..][..cin].fill(0.0);
+                    // SAFETY: inside `v` (above); through `dst`, the one pointer this
+                    // function writes `v` by.
+                    unsafe { std::ptr::write_bytes(dst.add((xi * BLOCK_TILES + p) * cin), 0, cin) };
                 }
                 continue;
             }
