@@ -53,6 +53,7 @@ fn bench_model_on_the_tiny_frame_fixture_prints_every_figure_as_json() {
     assert_eq!((v["threads"].as_u64(), v["dtype"].as_str(), v["iters"].as_u64()), (Some(1), Some("f32"), Some(1)));
     // One worker has no core to share: never pinned.
     assert_eq!(v["threads_pinned"], false);
+    assert_eq!(v["device"], "cpu");
     assert_eq!(v["model"]["variant"], "frame");
     assert_eq!(v["model"]["boxes"], 3);
     assert_eq!(v["model"]["input"], serde_json::json!([128, 96]));
@@ -137,6 +138,16 @@ fn bench_model_refuses_what_it_cannot_run_with_a_clear_message() {
 
     let out = bench(&["--weights", "tests/fixtures/tiny_frame/native", "--size", "64", "--no-peaks"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--size"), "{}", String::from_utf8_lossy(&out.stderr));
+
+    // A device name it does not know, and CUDA in a build without it, are refused up front.
+    let out = bench(&["--weights", "tests/fixtures/tiny_frame/native", "--device", "gpu", "--no-peaks"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--device \"gpu\"") && err.contains("cuda:N"), "{err}");
+    if !cfg!(feature = "cuda") {
+        let out = bench(&["--weights", "tests/fixtures/tiny_frame/native", "--device", "cuda", "--no-peaks"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("--features cuda"), "{err}");
+    }
 }
 
 #[test]

@@ -272,6 +272,13 @@ fn dockerfiles_are_multi_stage_non_root_and_probe_readyz() {
     let help = ServeHelp::load();
     check_dockerfile("Dockerfile", "--release", &help);
     check_dockerfile("Dockerfile.cuda", "--features cuda", &help);
+    // The CUDA image runs the model on its GPU; the plain one leaves `--device` at cpu.
+    let device = |name: &str| {
+        let stages = dockerfile_stages(&docker_dir().join(name));
+        stage_env(stages.last().unwrap()).into_iter().find(|(k, _)| k == "SURGSCENE_DEVICE").map(|(_, v)| v)
+    };
+    assert_eq!(device("Dockerfile.cuda").as_deref(), Some("cuda"));
+    assert!(matches!(device("Dockerfile").as_deref(), None | Some("cpu")));
 }
 
 #[test]

@@ -53,3 +53,24 @@ fn a_missing_weights_folder_fails_at_start_up_naming_it() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("/nonexistent/weights-dir"), "{err}");
 }
+
+/// `--device` is checked before the server listens: an unknown name lists the choices, and
+/// CUDA in a CPU-only build says how to build it.
+#[test]
+fn serve_refuses_a_device_it_cannot_use_at_start_up() {
+    let serve = |device: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_surgscene"))
+            .args(["serve", "--device", device, "--addr", "127.0.0.1:0", "--warmup-frames", "0"])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .unwrap()
+    };
+    let out = serve("tpu");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("cpu, cuda or cuda:N"), "{err}");
+    if !cfg!(feature = "cuda") {
+        let out = serve("cuda:0");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("--features cuda"), "{err}");
+    }
+}

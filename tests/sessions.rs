@@ -195,6 +195,7 @@ impl FrameModel for OracleModel {
             weights_hash: "feedfacefeedface".into(),
             caption_regions: 6,
             precision: None,
+            device: None,
         }
     }
     fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {

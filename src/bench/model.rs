@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use serde::Serialize;
 
 use super::input::{synthetic_frame, Encoding};
@@ -42,6 +42,8 @@ pub struct ModelBenchOptions {
     pub boxes: usize,
     pub encoding: Encoding,
     pub threads: usize,
+    /// `--device`: `cpu`, `cuda` or `cuda:N` (`model::device::open`).
+    pub device: String,
     pub dtype: BenchDtype,
     pub iters: usize,
     pub warmup: usize,
@@ -139,6 +141,9 @@ pub struct ModelBenchReport {
     pub threads: usize,
     /// Whether the compute workers were pinned to cores of their own (`SURGSCENE_PIN_THREADS`).
     pub threads_pinned: bool,
+    /// Where the model ran: `cpu` or `cuda:N` (stage times on a GPU wait for its queue to
+    /// drain, `MtlModel::forward_batch`, so each stage is its own).
+    pub device: String,
     pub dtype: BenchDtype,
     pub iters: usize,
     pub warmup: usize,
@@ -176,7 +181,7 @@ pub fn apply_dtype(model: &mut MtlModel, dtype: BenchDtype) -> anyhow::Result<()
 
 /// Load (or randomly initialise) the model the options describe, with BN folded.
 fn build_model(o: &ModelBenchOptions) -> anyhow::Result<(MtlModel, String, u64)> {
-    let device = Device::Cpu;
+    let device = crate::model::device::open(&o.device)?;
     let (mut model, origin, bytes) = match (&o.weights, o.variant) {
         (None, Some(variant)) => {
             let vocab = crate::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
@@ -333,7 +338,8 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
 
     let input = input_size(&model);
     let macs = super::flops::extractor_macs(model.config.variant, model.config.extractor.base_width, input[0], input[1], frame.boxes.len());
-    let peaks = o.peaks.map(measure_all);
+    // The peaks are the CPU's: beside a GPU's extractor they would mean nothing.
+    let peaks = o.peaks.filter(|_| model.device.is_cpu()).map(measure_all);
     let gflop = 2.0 * macs as f64 / 1e9;
     let gflops = gflop / (stages.extractor.p50 / 1e3);
     let share = |g: Option<f64>| g.map(|p| gflops / p);
@@ -352,6 +358,7 @@ pub fn run(o: &ModelBenchOptions) -> anyhow::Result<ModelBenchReport> {
         cpu: super::cpu_model(),
         threads: o.threads,
         threads_pinned: crate::model::kernels::threads::pinned(),
+        device: crate::model::device::name(&model.device),
         dtype: o.dtype,
         iters: o.iters,
         warmup: o.warmup,
@@ -409,7 +416,16 @@ pub fn render_text(r: &ModelBenchReport) -> String {
         "surgscene bench model: {} ({} variant, {}), input {}x{}, {} boxes, frame {}x{} {} ({} bytes)\n",
         r.model.name, r.model.variant, r.model.weights, r.model.input[0], r.model.input[1], r.model.boxes, r.frame[0], r.frame[1], r.encoding.name(), r.encoded_bytes
     );
-    s += &format!("cpu: {} | threads {}{} | dtype {:?} | {} iterations after {} warm-up\n", r.cpu, r.threads, if r.threads_pinned { " (pinned)" } else { "" }, r.dtype, r.iters, r.warmup);
+    s += &format!(
+        "cpu: {} | device {} | threads {}{} | dtype {:?} | {} iterations after {} warm-up\n",
+        r.cpu,
+        r.device,
+        r.threads,
+        if r.threads_pinned { " (pinned)" } else { "" },
+        r.dtype,
+        r.iters,
+        r.warmup
+    );
     s += &format!("caption: {}\n\n{} (ms)\n", r.caption, format_header(16));
     for (name, st) in r.stages.rows() {
         s += &format_row(name, st, 16);

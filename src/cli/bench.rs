@@ -89,6 +89,10 @@ pub struct ModelArgs {
     pub pool: PoolArgs,
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: BenchDtype,
+    /// Where the model runs: `cpu`, or `cuda` / `cuda:N` in a build with `--features cuda`
+    /// (candle's CUDA kernels, f32; the CPU peaks are then not measured). bench/gpu.sh.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// Timed iterations.
     #[arg(long, default_value_t = 20)]
     pub iters: usize,
@@ -222,6 +226,7 @@ fn model(a: ModelArgs) -> anyhow::Result<()> {
         boxes: a.boxes,
         encoding: a.encoding,
         threads,
+        device: a.device,
         dtype: a.dtype,
         iters: a.iters,
         warmup: a.warmup,

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::cli::train::{device, load_frames};
+use crate::cli::train::load_frames;
 use crate::model::mtl::{default_weights_dir, MtlModel};
 use crate::train::evaluate::{baseline, predict, score};
 
@@ -35,7 +35,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let dev = device(&a.device)?;
+    let dev = crate::model::device::open(&a.device)?;
     let dir = a.weights.clone().unwrap_or_else(default_weights_dir);
     let model = MtlModel::load(&dir, &dev)?;
     let frames = load_frames(&a.data, &a.split, &model, a.max_frames)?;

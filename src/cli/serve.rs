@@ -27,6 +27,12 @@ pub struct Args {
     /// `f32`: the reference arithmetic. `GET /v1/model` says which one runs.
     #[arg(long, env = "SURGSCENE_PRECISION", value_enum, default_value = "auto")]
     pub precision: PrecisionArg,
+    /// Where the model runs: `cpu` (our AVX-512/AMX kernels), or `cuda` / `cuda:N` for an
+    /// NVIDIA GPU in a build with `--features cuda` (candle's CUDA kernels, f32; bf16 is the
+    /// CPU's AMX mode, so `--precision auto` means f32 there). Frames are decoded and
+    /// cropped on the CPU either way.
+    #[arg(long, env = "SURGSCENE_DEVICE", default_value = "cpu")]
+    pub device: String,
     /// Synthetic 1280×1024 frames run through the model before the server listens, so the
     /// first camera frames are not its slowest (a fresh process fills its buffers over its first
     /// frames). 0: listen at once.
@@ -146,10 +152,10 @@ pub enum PrecisionArg {
     Bf16,
 }
 
-/// Load the native weights folder at `dir` on the CPU (or the first CUDA device with
-/// `--features cuda`), in `precision` where the hardware allows it, else f32 with a warning.
-pub fn load_model(dir: &Path, precision: PrecisionArg) -> anyhow::Result<Arc<dyn FrameModel>> {
-    let device = candle_core::Device::Cpu;
+/// Load the native weights folder at `dir` onto `device` (`--device`), in `precision` where
+/// the hardware allows it, else f32 with a warning (`--precision bf16`) or an info line (`auto`).
+pub fn load_model(dir: &Path, precision: PrecisionArg, device: &str) -> anyhow::Result<Arc<dyn FrameModel>> {
+    let device = crate::model::device::open(device)?;
     let mut model = crate::model::mtl::MtlModel::load(dir, &device)?;
     if precision != PrecisionArg::F32 {
         match model.set_precision(crate::model::extractor::Precision::Bf16) {
@@ -167,8 +173,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // The compute pool (RAYON_NUM_THREADS, else every core), before the model's first op.
     crate::model::kernels::threads::configure(None, args.pin_threads)?;
     let weights = cfg.weights.clone().unwrap_or_else(default_weights_dir);
-    let model = load_model(&weights, args.precision).with_context(|| format!("loading the model from {}", weights.display()))?;
-    let precision = model.info().precision;
+    let model = load_model(&weights, args.precision, &args.device).with_context(|| format!("loading the model from {}", weights.display()))?;
+    let (precision, device) = (model.info().precision, model.info().device);
     crate::engine::warmup::warm_up_and_log(&*model, args.warmup_frames);
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async move {
@@ -176,6 +182,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let server = Server::bind(model, cfg).await?;
         let addr = server.local_addr();
         println!("surgscene serving on http://{addr}");
+        println!("device: {}", device.as_deref().unwrap_or("cpu"));
         println!("precision: {}", match precision.as_deref() {
             Some("bf16") => "bf16 (extractor convolutions bf16 on AMX, caption decoder weights f16)",
             Some(other) => other,

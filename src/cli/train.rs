@@ -79,7 +79,7 @@ pub struct Common {
     /// --max-val-frames alone would score only the first ones.
     #[arg(long, default_value_t = 1)]
     pub val_every: usize,
-    /// `cpu`, or `cuda` when built with the `cuda` feature.
+    /// `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
     /// Also train on this dataset (e.g. source-domain frames while adapting to the target,
@@ -244,13 +244,6 @@ pub struct MtlArgs {
     pub label_smoothing: f64,
 }
 
-pub fn device(name: &str) -> anyhow::Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => Device::new_cuda(0).context("--device cuda: this build has no CUDA (build with --features cuda) or no GPU is visible"),
-        other => bail!("--device {other}: expected cpu or cuda"),
-    }
-}
 
 /// Open a split and prepare its frames for `model`'s extractor.
 pub fn load_frames(root: &Path, split: &str, model: &MtlModel, limit: Option<usize>) -> anyhow::Result<Vec<TrainFrame>> {
@@ -351,7 +344,7 @@ fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
 
 fn extractor(a: ExtractorArgs) -> anyhow::Result<()> {
     let c = &a.common;
-    let dev = device(&c.device)?;
+    let dev = crate::model::device::open(&c.device)?;
     let resumed = if c.resume { latest_checkpoint(&c.out) } else { None };
     let (model, varmap) = match resumed.as_ref().or(a.init.as_ref()) {
         Some(p) => load_trainable(p, &[], c.seed, &dev)?,
@@ -424,7 +417,7 @@ fn extractor(a: ExtractorArgs) -> anyhow::Result<()> {
 
 fn caption(a: CaptionArgs) -> anyhow::Result<()> {
     let c = &a.common;
-    let dev = device(&c.device)?;
+    let dev = crate::model::device::open(&c.device)?;
     let reinit: &[&str] = if a.fresh { &["caption."] } else { &[] };
     let (model, varmap) = starting_model(c, Some(&a.weights), reinit, &dev)?;
     let config = with_provenance(model.config.clone(), "caption");
@@ -448,7 +441,7 @@ fn caption(a: CaptionArgs) -> anyhow::Result<()> {
 
 fn graph(a: GraphArgs) -> anyhow::Result<()> {
     let c = &a.common;
-    let dev = device(&c.device)?;
+    let dev = crate::model::device::open(&c.device)?;
     let reinit: &[&str] = if a.fresh { &["scene_graph."] } else { &[] };
     let (model, varmap) = starting_model(c, Some(&a.weights), reinit, &dev)?;
     let config = with_provenance(model.config.clone(), "graph");
@@ -545,7 +538,7 @@ pub fn assemble(extractor: &Path, caption: &Path, graph: &Path, out: &Path) -> a
 
 fn mtl(a: MtlArgs) -> anyhow::Result<()> {
     let c = &a.common;
-    let dev = device(&c.device)?;
+    let dev = crate::model::device::open(&c.device)?;
     let run = RunDir::create(&c.out)?;
     let init = match (&a.weights, &a.extractor) {
         (Some(w), _) => w.clone(),

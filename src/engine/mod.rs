@@ -228,6 +228,7 @@ mod tests {
                 weights_hash: String::new(),
                 caption_regions: 6,
                 precision: None,
+                device: None,
             }
         }
         fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {

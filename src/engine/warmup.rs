@@ -103,6 +103,7 @@ mod tests {
                 weights_hash: String::new(),
                 caption_regions: 6,
                 precision: None,
+                device: None,
             }
         }
         fn prepare(&self, frame: &mut FrameInput) -> Result<(), ModelError> {

@@ -4,6 +4,7 @@
 pub mod caption;
 pub mod cbs;
 pub mod config;
+pub mod device;
 pub mod error;
 pub mod extractor;
 pub mod graph;

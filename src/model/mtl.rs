@@ -71,6 +71,14 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
+/// Milliseconds since `t` once `device` has finished the work queued so far: a GPU runs its
+/// ops asynchronously, so without the wait a stage's time would land in the next one that
+/// reads a result back. (A no-op on the CPU.)
+fn ms_on(device: &Device, t: Instant) -> candle_core::Result<f64> {
+    device.synchronize()?;
+    Ok(ms(t))
+}
+
 impl MtlModel {
     /// Build from a VarBuilder whose root holds `feature_extractor.*`, `caption.*`,
     /// `scene_graph.*` and `word_vectors`.
@@ -224,14 +232,14 @@ impl MtlModel {
             None => {
                 let t = Instant::now();
                 built = self.extractor.preprocess(f.image, &bxs, &self.device)?;
-                timings.insert("preprocess".into(), ms(t));
+                timings.insert("preprocess".into(), ms_on(&self.device, t)?);
                 &built
             }
         };
 
         let t = Instant::now();
         let feats = self.extractor.features(input, &bxs, wh, false)?;
-        timings.insert("extractor".into(), ms(t));
+        timings.insert("extractor".into(), ms_on(&self.device, t)?);
 
         // Caption: the first `regions` boxes, zero-padded (SPEC §9.37).
         let t = Instant::now();
@@ -240,7 +248,7 @@ impl MtlModel {
         let cap_in = feats.narrow(0, 0, n_cap)?;
         let cap_in = if n_cap < regions { cap_in.pad_with_zeros(0, 0, regions - n_cap)? } else { cap_in };
         let (enc, mask) = self.caption.encode(&cap_in.unsqueeze(0)?, &[n_cap], false)?;
-        timings.insert("caption_encoder".into(), ms(t));
+        timings.insert("caption_encoder".into(), ms_on(&self.device, t)?);
         Ok(EncodedFrame { feats, enc, mask, bxs, classes, wh, timings })
     }
 
@@ -268,7 +276,7 @@ impl MtlModel {
         let words = self.word_vectors.index_select(&Tensor::new(cls_idx.as_slice(), &self.device)?, 0)?;
         let edge_logits =
             self.graph.forward_t(&GraphInput { visual: &e.feats, words: &words, boxes: &e.bxs, classes: &e.classes, frame_wh: e.wh }, false)?;
-        Ok((edge_logits, ms(t)))
+        Ok((edge_logits, ms_on(&self.device, t)?))
     }
 
     /// One frame's answer from its encoding, its beam search's tokens and its graph.
@@ -374,6 +382,7 @@ impl MtlModel {
             weights_hash: self.weights_hash.clone(),
             caption_regions: self.config.caption.regions,
             precision: Some(self.precision().name().into()),
+            device: Some(crate::model::device::name(&self.device)),
         }
     }
 }

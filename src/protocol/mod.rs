@@ -79,4 +79,7 @@ pub struct ModelInfo {
     /// Arithmetic of the extractor's convolutions, `f32` or `bf16` (`serve --precision`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub precision: Option<String>,
+    /// Where the model runs, `cpu` or `cuda:N` (`serve --device`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
 }

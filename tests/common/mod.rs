@@ -89,6 +89,7 @@ impl FrameModel for TestModel {
             weights_hash: "0123456789abcdef".into(),
             caption_regions: 6,
             precision: None,
+            device: None,
         }
     }
 

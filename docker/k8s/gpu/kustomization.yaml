@@ -1,6 +1,6 @@
 # GPU variant: the CUDA image (docker/Dockerfile.cuda) and one GPU per pod on GPU nodes.
-# Needs the NVIDIA device plugin (or GPU operator). Note: `serve` still runs the model on
-# the CPU (docs/DEPLOY.md, "GPU"); this overlay is ready for the device switch.
+# Needs the NVIDIA device plugin (or GPU operator). The image serves on the pod's GPU
+# (SURGSCENE_DEVICE=cuda in docker/Dockerfile.cuda; docs/DEPLOY.md, "GPU").
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 resources:
