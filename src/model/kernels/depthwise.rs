@@ -124,36 +124,159 @@ simd_fn! {
             relu,
             c,
         };
-        // Four pixels at a time where the channels come in runs of 16: see `Kernel::run4`.
-        let mut ox = 0;
-        if c % 16 == 0 {
-            while ox + 4 <= w {
-                for c0 in (0..c).step_by(16) {
-                    // SAFETY: pixels ox..ox + 4 ≤ w and channels c0 + 16 ≤ c: inside the
-                    // bounds asserted above.
-                    unsafe { k.run4::<16>(ox, c0) };
+        #[cfg(target_arch = "x86_64")]
+        if c % 16 == 0 && super::simd::simd_level() == super::simd::SimdLevel::Avx512 {
+            // SAFETY: the CPU has AVX-512 (checked), and AVX512-BF16 where that is taken
+            // (`rounds_by_instruction`); `k`'s bounds were asserted above.
+            return unsafe {
+                if k.dst16.is_some() && rounds_by_instruction() {
+                    pixels_rounding_by_instruction(&k, w)
+                } else {
+                    pixels_avx512(&k, w)
                 }
-                ox += 4;
-            }
+            };
         }
-        for ox in ox..w {
-            let mut c0 = 0;
-            // SAFETY: pixel ox < w and channels c0 + N ≤ c: inside the bounds asserted above.
+        // SAFETY: `k`'s bounds were asserted above for these `w` pixels.
+        unsafe { pixels::<false, 0, ANY, ANY>(&k, w) }
+    }
+}
+
+/// Whether bf16 outputs of 16 channels are rounded by `VCVTNEPS2BF16` (AVX512-BF16, which
+/// every AMX CPU has) instead of six integer vector operations (`amx::f32_to_bf16`). Those six
+/// and the nine multiply-adds share the same two 512-bit ports, so the rounding was 40 % of
+/// the ports' work for a bf16 output. The instruction gives the same bits for every finite
+/// value but a denormal one, which it flushes to zero (the AMX products reading the map treat
+/// bf16 denormals as zero anyway), and it keeps NaNs quiet.
+#[cfg(target_arch = "x86_64")]
+fn rounds_by_instruction() -> bool {
+    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *HAS.get_or_init(|| {
+        super::simd::simd_level() == super::simd::SimdLevel::Avx512 && std::arch::is_x86_feature_detected!("avx512bf16")
+    })
+}
+
+/// `pixels_fixed::<true>` compiled with AVX512-BF16.
+///
+/// # Safety
+/// The CPU has AVX512-BF16 and AVX-512, and `pixels`' contract holds.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512bf16,avx2,fma")]
+unsafe fn pixels_rounding_by_instruction(k: &Kernel, w: usize) {
+    // SAFETY: this function's contract.
+    unsafe { pixels_fixed::<true>(k, w) }
+}
+
+/// `pixels_fixed::<false>` compiled with AVX-512 (f32 outputs, or no AVX512-BF16).
+///
+/// # Safety
+/// The CPU has AVX-512, and `pixels`' contract holds.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+unsafe fn pixels_avx512(k: &Kernel, w: usize) {
+    // SAFETY: this function's contract.
+    unsafe { pixels_fixed::<false>(k, w) }
+}
+
+/// `pixels` with the channel count and epilogue as constants where they are the paper crop
+/// variant's (else as `pixels` reads them).
+///
+/// # Safety
+/// `pixels`' contract; with `BY_INSTRUCTION` the caller is compiled with AVX512-BF16.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn pixels_fixed<const BY_INSTRUCTION: bool>(k: &Kernel, w: usize) {
+    // The paper crop variant's channel counts and epilogues as constants: with the channel count
+    // known, every load of a row's six columns and nine taps is an immediate offset from one
+    // base, and the epilogue needs no branch per vector. Before, the loop spilled its many
+    // per-column addresses and the epilogue's flags to the stack and reloaded them (`perf
+    // annotate`: a third of the samples on scalar moves).
+    macro_rules! fixed {
+        ($($c:literal)*) => {
+            // SAFETY: this function's contract; each arm's RES matches `k.res`.
             unsafe {
-                while c0 + 16 <= c {
-                    k.run::<16>(ox, c0);
-                    c0 += 16;
-                }
-                if c0 + 8 <= c {
-                    k.run::<8>(ox, c0);
-                    c0 += 8;
-                }
-                while c0 < c {
-                    k.run::<1>(ox, c0);
-                    c0 += 1;
+                match (k.c, k.res, k.relu) {
+                    $(
+                        ($c, None, false) => pixels::<BY_INSTRUCTION, $c, RES_NONE, RELU_OFF>(k, w),
+                        ($c, None, true) => pixels::<BY_INSTRUCTION, $c, RES_NONE, RELU_ON>(k, w),
+                        ($c, Some(ResidualPtr::Bf16(_)), true) => pixels::<BY_INSTRUCTION, $c, RES_BF16, RELU_ON>(k, w),
+                        ($c, Some(ResidualPtr::F32(_)), true) => pixels::<BY_INSTRUCTION, $c, RES_F32, RELU_ON>(k, w),
+                    )*
+                    _ => pixels::<BY_INSTRUCTION, 0, ANY, ANY>(k, w),
                 }
             }
+        };
+    }
+    fixed!(64 128 256 512)
+}
+
+/// The row's `w` pixels: four at a time where the channels come in runs of 16 (see
+/// `Kernel::run4`), the rest one at a time. `BY_INSTRUCTION`: 16-channel bf16 outputs rounded by
+/// `VCVTNEPS2BF16` (only inside `pixels_rounding_by_instruction`).
+///
+/// # Safety
+/// `k`'s pointers address `w` pixels of `k.c` channels (checked by `depthwise_row`).
+#[inline(always)]
+unsafe fn pixels<const BY_INSTRUCTION: bool, const C: usize, const RES: u8, const RELU: u8>(k: &Kernel, w: usize) {
+    let c = if C == 0 { k.c } else { C };
+    let mut ox = 0;
+    if c % 16 == 0 {
+        while ox + 4 <= w {
+            for c0 in (0..c).step_by(16) {
+                // SAFETY: pixels ox..ox + 4 ≤ w and channels c0 + 16 ≤ c: inside the bounds of
+                // this function's contract.
+                unsafe { k.run4::<16, BY_INSTRUCTION, C, RES, RELU>(ox, c0) };
+            }
+            ox += 4;
         }
+    }
+    for ox in ox..w {
+        let mut c0 = 0;
+        // SAFETY: pixel ox < w and channels c0 + N ≤ c: inside the bounds of the contract.
+        unsafe {
+            while c0 + 16 <= c {
+                k.run::<16, BY_INSTRUCTION>(ox, c0);
+                c0 += 16;
+            }
+            if c0 + 8 <= c {
+                k.run::<8, false>(ox, c0);
+                c0 += 8;
+            }
+            while c0 < c {
+                k.run::<1, false>(ox, c0);
+                c0 += 1;
+            }
+        }
+    }
+}
+
+/// Store 16 values as bf16 at `dst`, rounded by `VCVTNEPS2BF16` when `BY_INSTRUCTION` (and
+/// `N == 16`), else by `amx::f32_to_bf16`.
+///
+/// # Safety
+/// `dst` addresses `N` values; with `BY_INSTRUCTION` the CPU has AVX512-BF16 (the caller is
+/// compiled with it: `pixels_rounding_by_instruction`).
+#[inline(always)]
+unsafe fn store_bf16<const N: usize, const BY_INSTRUCTION: bool>(dst: *mut u16, v: &[f32; N]) {
+    #[cfg(target_arch = "x86_64")]
+    if BY_INSTRUCTION && N == 16 {
+        // SAFETY: 16 values at `v` and `dst` (N == 16); the feature is this function's contract.
+        return unsafe { store_bf16_by_instruction(dst, v.as_ptr()) };
+    }
+    // SAFETY: `dst` addresses N values (the contract).
+    unsafe { dst.cast::<[u16; N]>().write_unaligned(v.map(f32_to_bf16)) }
+}
+
+/// # Safety
+/// 16 values at `src` and at `dst`; the CPU has AVX512-BF16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512bf16")]
+#[inline]
+unsafe fn store_bf16_by_instruction(dst: *mut u16, src: *const f32) {
+    use std::arch::x86_64::{__m256i, _mm256_storeu_si256, _mm512_cvtneps_pbh, _mm512_loadu_ps};
+    // SAFETY: the contract.
+    unsafe {
+        let b = _mm512_cvtneps_pbh(_mm512_loadu_ps(src));
+        _mm256_storeu_si256(dst.cast::<__m256i>(), std::mem::transmute::<_, __m256i>(b));
     }
 }
 
@@ -208,7 +331,35 @@ impl ResidualPtr {
     }
 }
 
+/// What a specialised `run4` knows at compile time (`pixels_rounding_by_instruction`): the
+/// residual (none, f32 or bf16) and whether ReLU applies; `ANY` reads them from the `Kernel`.
+const ANY: u8 = 0;
+const RES_NONE: u8 = 1;
+const RES_F32: u8 = 2;
+const RES_BF16: u8 = 3;
+const RELU_OFF: u8 = 1;
+const RELU_ON: u8 = 2;
+
 impl Kernel {
+    /// `N` residual values at `o`, where `RES` says which residual the kernel has (`ANY`: as
+    /// `self.res` says).
+    ///
+    /// # Safety
+    /// In bounds; a `RES` other than `ANY` matches `self.res`.
+    #[inline(always)]
+    unsafe fn residual<const N: usize, const RES: u8>(&self, o: usize) -> Option<[f32; N]> {
+        // SAFETY: the contract.
+        unsafe {
+            match (RES, self.res) {
+                (RES_NONE, _) => None,
+                (RES_F32, Some(ResidualPtr::F32(p))) => Some(lane::<N>(p, o)),
+                (RES_BF16, Some(ResidualPtr::Bf16(p))) => Some(p.add(o).cast::<[u16; N]>().read_unaligned().map(bf16_to_f32)),
+                (ANY, r) => r.map(|r| r.lane::<N>(o)),
+                _ => std::hint::unreachable_unchecked(),
+            }
+        }
+    }
+
     /// Channels `c0..c0 + N` of pixels `ox..ox + 4`. One pixel at a time (`run`) waits on its
     /// nine dependent multiply-adds and loads every input vector three times, once for each
     /// window that shares it; here the four pixels' chains run side by side, each of the six
@@ -220,14 +371,14 @@ impl Kernel {
     /// # Safety
     /// `ox + 4 ≤` the row's pixels and `c0 + N ≤ c`.
     #[inline(always)]
-    unsafe fn run4<const N: usize>(&self, ox: usize, c0: usize) {
-        let c = self.c;
+    unsafe fn run4<const N: usize, const BY_INSTRUCTION: bool, const C: usize, const RES: u8, const RELU: u8>(&self, ox: usize, c0: usize) {
+        let c = if C == 0 { self.c } else { C };
         // SAFETY: within the bounds `depthwise_row` asserted (this function's contract).
         unsafe {
             let mut v = [lane::<N>(self.bias, c0); 4];
-            if let Some(r) = self.res {
+            if RES != RES_NONE {
                 for (p, vp) in v.iter_mut().enumerate() {
-                    let r = r.lane::<N>((ox + p) * c + c0);
+                    let Some(r) = self.residual::<N, RES>((ox + p) * c + c0) else { break };
                     for i in 0..N {
                         vp[i] += r[i];
                     }
@@ -245,7 +396,7 @@ impl Kernel {
                 }
             }
             for (p, vp) in v.iter_mut().enumerate() {
-                if self.relu {
+                if RELU == RELU_ON || (RELU == ANY && self.relu) {
                     for vi in vp.iter_mut() {
                         *vi = vi.max(0.0);
                     }
@@ -255,7 +406,7 @@ impl Kernel {
                     d.add(o).cast::<[f32; N]>().write_unaligned(*vp);
                 }
                 if let Some(d) = self.dst16 {
-                    d.add(o).cast::<[u16; N]>().write_unaligned(vp.map(f32_to_bf16));
+                    store_bf16::<N, BY_INSTRUCTION>(d.add(o), vp);
                 }
             }
         }
@@ -267,7 +418,7 @@ impl Kernel {
     /// # Safety
     /// `ox` is a pixel of the row and `c0 + N ≤ c`.
     #[inline(always)]
-    unsafe fn run<const N: usize>(&self, ox: usize, c0: usize) {
+    unsafe fn run<const N: usize, const BY_INSTRUCTION: bool>(&self, ox: usize, c0: usize) {
         let c = self.c;
         let o = ox * c + c0;
         // SAFETY: within the bounds `depthwise_row` asserted (this function's contract).
@@ -297,7 +448,7 @@ impl Kernel {
                 d.add(o).cast::<[f32; N]>().write_unaligned(v);
             }
             if let Some(d) = self.dst16 {
-                d.add(o).cast::<[u16; N]>().write_unaligned(v.map(f32_to_bf16));
+                store_bf16::<N, BY_INSTRUCTION>(d.add(o), &v);
             }
         }
     }
@@ -347,9 +498,9 @@ mod tests {
                     // SAFETY: pixels 1..5 and 16 channels from c0 lie inside every buffer above.
                     unsafe {
                         if four {
-                            k.run4::<16>(1, c0);
+                            k.run4::<16, false, 0, ANY, ANY>(1, c0);
                         } else {
-                            (1..5).for_each(|ox| k.run::<16>(ox, c0));
+                            (1..5).for_each(|ox| k.run::<16, false>(ox, c0));
                         }
                     }
                 }
@@ -359,6 +510,93 @@ mod tests {
             assert!(one == four, "residual {with_res}, relu {relu}: four pixels at once differ from one at a time");
             // Pixels 1..5 were written, the others not.
             assert!(four.1[c..5 * c].iter().all(|&v| v != 0xffff) && four.1[5 * c..].iter().all(|&v| v == 0xffff));
+        }
+    }
+
+    /// `VCVTNEPS2BF16` gives `amx::f32_to_bf16`'s bits for every normal and infinite value
+    /// (random bit patterns and the rounding ties), ±0 for denormals and a NaN for a NaN; and a
+    /// whole row rounded by it equals the row rounded by `f32_to_bf16`.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn rounding_by_instruction_gives_the_scalar_bits() {
+        if !rounds_by_instruction() {
+            eprintln!("skipped: no AVX512-BF16 on this CPU");
+            return;
+        }
+        let mut state = 0x9e37_79b9u32;
+        let mut bits: Vec<u32> = (0..1 << 16)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                state
+            })
+            .collect();
+        // Ties to even both ways, the largest finite, infinities, zeros, a denormal, NaNs.
+        bits.extend([0x3f80_8000, 0x3f81_8000, 0x7f7f_ffff, 0x7f80_0000, 0xff80_0000, 0, 0x8000_0000, 0x0000_0001, 0x7f80_0001, 0xffc0_0000]);
+        bits.resize(bits.len().next_multiple_of(16), 0x3f80_0000);
+        for chunk in bits.chunks(16) {
+            let v: [f32; 16] = std::array::from_fn(|i| f32::from_bits(chunk[i]));
+            let mut got = [0u16; 16];
+            // SAFETY: 16 values each way; the CPU has AVX512-BF16 (checked above).
+            unsafe { store_bf16_by_instruction(got.as_mut_ptr(), v.as_ptr()) };
+            for (x, g) in v.iter().zip(got) {
+                let exp = (x.to_bits() >> 23) & 0xff;
+                match exp {
+                    0 => assert_eq!(g, (x.to_bits() >> 16) as u16 & 0x8000, "denormal {x:e} flushes to a signed zero"),
+                    0xff if x.is_nan() => assert!(bf16_to_f32(g).is_nan(), "NaN {:#x} stays NaN, got {g:#x}", x.to_bits()),
+                    _ => assert_eq!(g, f32_to_bf16(*x), "{x:e} ({:#x})", x.to_bits()),
+                }
+            }
+        }
+        #[derive(Clone, Copy)]
+        enum Path {
+            Instruction,
+            Avx512,
+            Generic,
+        }
+        // Whole rows, on the generic path (32 channels) and the specialised ones (64: every
+        // residual and ReLU the crop variant uses, and one it does not, which takes the generic
+        // arm), into bf16 alone and into both maps.
+        for c in [32, 64] {
+            let w = 11;
+            let x = values(3 * (w + 2) * c, 5);
+            let taps = values(9 * c, 6);
+            let bias = values(c, 7);
+            let res32 = values(w * c, 8);
+            let res16: Vec<u16> = res32.iter().map(|&v| f32_to_bf16(v)).collect();
+            for (res, relu, with_f32) in [(0, false, false), (0, true, false), (1, true, false), (2, true, false), (2, true, true), (1, false, false)] {
+                let row = |path: Path| {
+                    let (mut d32, mut d16) = (vec![f32::NAN; w * c], vec![0xffffu16; w * c]);
+                    let k = Kernel {
+                        x: [0, 1, 2].map(|dy| x[dy * (w + 2) * c..].as_ptr()),
+                        taps: taps.as_ptr(),
+                        bias: bias.as_ptr(),
+                        res: match res {
+                            1 => Some(ResidualPtr::F32(res32.as_ptr())),
+                            2 => Some(ResidualPtr::Bf16(res16.as_ptr())),
+                            _ => None,
+                        },
+                        dst: with_f32.then_some(d32.as_mut_ptr()),
+                        dst16: Some(d16.as_mut_ptr()),
+                        relu,
+                        c,
+                    };
+                    // SAFETY: w pixels of c channels in every buffer above; the feature was checked.
+                    unsafe {
+                        match path {
+                            Path::Instruction => pixels_rounding_by_instruction(&k, w),
+                            Path::Avx512 => pixels_avx512(&k, w),
+                            Path::Generic => pixels::<false, 0, ANY, ANY>(&k, w),
+                        }
+                    }
+                    (d32.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), d16)
+                };
+                let (a, b) = (row(Path::Instruction), row(Path::Generic));
+                assert!(a == b, "c {c}, residual {res}, relu {relu}, f32 out {with_f32}: the rows differ");
+                assert!(row(Path::Avx512) == b, "c {c}, residual {res}, relu {relu}, f32 out {with_f32}: the AVX-512 rows differ");
+                assert!(a.1.iter().all(|&v| v != 0xffff), "every value written");
+            }
         }
     }
 }
