@@ -195,4 +195,25 @@ fn bench_precision_counts_changed_frames_on_the_default_model() {
     // bf16 really ran (the probabilities moved) and stayed close.
     assert!(dp > 0.0 && dp < 0.05, "{v}");
     assert!(v["extractor_ms_f32"].as_f64().unwrap() > 0.0 && v["extractor_ms_reduced"].as_f64().unwrap() > 0.0);
+    // The features moved too, relative to their scale, and the candidate ran on the CPU.
+    let df = v["max_feature_rel_diff"].as_f64().unwrap();
+    assert!(df > 0.0 && df < 0.1, "{v}");
+    assert_eq!(v["device"], "cpu");
+}
+
+/// `bench precision` compares against f32 on the CPU, so f32 on the CPU is refused (it would
+/// compare the model with itself), and so is CUDA where the build has none.
+#[test]
+fn bench_precision_refuses_comparing_the_reference_with_itself() {
+    let run = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_surgscene")).args(["bench", "precision", "--frames", "1"]).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().expect("the binary runs")
+    };
+    let out = run(&["--dtype", "f32"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--dtype f32 on the CPU") && err.contains("--device"), "{err}");
+    if !cfg!(feature = "cuda") {
+        let out = run(&["--dtype", "f32", "--device", "cuda"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("--features cuda"), "{err}");
+    }
 }

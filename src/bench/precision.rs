@@ -1,7 +1,9 @@
-//! What reduced precision costs in answers (issue #8: "state the measured error and the share
-//! of frames whose labels or caption change, which must stay ≤ 1%"): the same model loaded
-//! twice, f32 and bf16, on the same synthetic surgical frames (both domains, boxes from the
-//! generator's ground truth), compared answer by answer.
+//! What reduced precision or another device costs in answers (issue #8: "state the measured
+//! error and the share of frames whose labels or caption change, which must stay ≤ 1%"; "checks
+//! CUDA against CPU (1e-3 relative)"): the same model loaded twice — the reference, f32 on the
+//! CPU, and the candidate, in `dtype` on `device` — on the same synthetic surgical frames (both
+//! domains, boxes from the generator's ground truth), compared answer by answer and feature by
+//! feature.
 
 use std::path::PathBuf;
 
@@ -18,6 +20,8 @@ use crate::protocol::{BoxInput, Report};
 pub struct PrecisionOptions {
     pub weights: Option<PathBuf>,
     pub dtype: BenchDtype,
+    /// Where the candidate runs (`model::device::open`): `cpu`, or `cuda` (f32) against the CPU.
+    pub device: String,
     /// Frames in all, split over sequences of both domains.
     pub frames: usize,
     pub frames_per_sequence: usize,
@@ -28,6 +32,8 @@ pub struct PrecisionOptions {
 pub struct PrecisionReport {
     pub weights: String,
     pub dtype: BenchDtype,
+    /// Where the candidate ran (`cpu`, `cuda:0`); the reference is f32 on the CPU.
+    pub device: String,
     pub frames: usize,
     pub edges: usize,
     /// Frames whose interaction label on some edge differs from f32.
@@ -40,6 +46,9 @@ pub struct PrecisionReport {
     /// Largest |p_bf16 − p_f32| over all edges and the 13 interaction probabilities.
     pub max_prob_diff: f32,
     pub mean_prob_diff: f32,
+    /// Largest |feature_candidate − feature_reference| over the reference frame's largest
+    /// |feature|, over all frames (the extractor's per-box features).
+    pub max_feature_rel_diff: f32,
     /// Median extractor ms per frame in each precision (same frames, alternating).
     pub extractor_ms_f32: f64,
     pub extractor_ms_reduced: f64,
@@ -59,20 +68,21 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
-    if o.dtype == BenchDtype::F32 {
-        anyhow::bail!("--dtype f32: compare a reduced precision (bf16) against f32");
+    let device = crate::model::device::open(&o.device)?;
+    if o.dtype == BenchDtype::F32 && device.is_cpu() {
+        anyhow::bail!("--dtype f32 on the CPU is the reference itself: compare bf16, or another --device");
     }
     let dir = o.weights.clone().unwrap_or_else(default_weights_dir);
-    let device = Device::Cpu;
-    let load = || MtlModel::load(&dir, &device).with_context(|| format!("loading the model from {}", dir.display()));
-    let reference = load()?;
-    let mut reduced = load()?;
+    let load = |device: &Device| MtlModel::load(&dir, device).with_context(|| format!("loading the model from {}", dir.display()));
+    let reference = load(&Device::Cpu)?;
+    let mut reduced = load(&device)?;
     apply_dtype(&mut reduced, o.dtype)?;
 
     let per_seq = o.frames_per_sequence.max(1);
     let mut r = PrecisionReport {
         weights: dir.display().to_string(),
         dtype: o.dtype,
+        device: crate::model::device::name(&device),
         frames: 0,
         edges: 0,
         frames_label_changed: 0,
@@ -81,6 +91,7 @@ pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
         share_changed: 0.0,
         max_prob_diff: 0.0,
         mean_prob_diff: 0.0,
+        max_feature_rel_diff: 0.0,
         extractor_ms_f32: 0.0,
         extractor_ms_reduced: 0.0,
         beam_search_ms_f32: 0.0,
@@ -110,6 +121,7 @@ pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
                 .collect();
             let a = reference.infer(&f.image, &boxes)?;
             let b = reduced.infer(&f.image, &boxes)?;
+            r.max_feature_rel_diff = r.max_feature_rel_diff.max(feature_rel_diff(&reference, &reduced, &f.image, &boxes)?);
             ms32.push(a.timings_ms.get("extractor").copied().unwrap_or(f64::NAN));
             ms16.push(b.timings_ms.get("extractor").copied().unwrap_or(f64::NAN));
             beam32.push(a.timings_ms.get("beam_search").copied().unwrap_or(f64::NAN));
@@ -131,6 +143,20 @@ pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
     r.beam_search_ms_f32 = median(beam32);
     r.beam_search_ms_reduced = median(beam16);
     Ok(r)
+}
+
+/// The two models' per-box features of one frame: largest difference over the reference's
+/// largest magnitude.
+fn feature_rel_diff(reference: &MtlModel, candidate: &MtlModel, image: &image::RgbImage, boxes: &[BoxInput]) -> anyhow::Result<f32> {
+    let valid = reference.validate(image, boxes)?;
+    let bxs: Vec<[i64; 4]> = valid.iter().map(|b| b.bbox).collect();
+    let features = |m: &MtlModel| -> anyhow::Result<Vec<f32>> {
+        let t = m.extractor.features(&m.preprocess(image, &valid)?, &bxs, image.dimensions(), false)?;
+        Ok(t.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?)
+    };
+    let (a, b) = (features(reference)?, features(candidate)?);
+    let scale = a.iter().fold(0f32, |m, v| m.max(v.abs())).max(f32::MIN_POSITIVE);
+    Ok(a.iter().zip(&b).map(|(x, y)| (x - y).abs() / scale).fold(0f32, f32::max))
 }
 
 /// Tally one frame; `Some(what changed)` if its labels or caption did.
@@ -165,12 +191,16 @@ fn compare(a: &Report, b: &Report, r: &mut PrecisionReport, prob_sum: &mut f64, 
 
 pub fn render_text(r: &PrecisionReport) -> String {
     let pct = |n: usize| 100.0 * n as f64 / r.frames.max(1) as f64;
-    let dtype = format!("{:?}", r.dtype).to_lowercase();
-    let mut s = format!("{dtype} vs f32 on {} synthetic frames ({} edges), weights {}\n", r.frames, r.edges, r.weights);
+    let dtype = match r.device.as_str() {
+        "cpu" => format!("{:?}", r.dtype).to_lowercase(),
+        d => format!("{:?} on {d}", r.dtype).to_lowercase(),
+    };
+    let mut s = format!("{dtype} vs f32 on the CPU, {} synthetic frames ({} edges), weights {}\n", r.frames, r.edges, r.weights);
     s += &format!("frames with a changed label:   {:>5} ({:.2}%)\n", r.frames_label_changed, pct(r.frames_label_changed));
     s += &format!("frames with a changed caption: {:>5} ({:.2}%)\n", r.frames_caption_changed, pct(r.frames_caption_changed));
     s += &format!("frames changed (either):       {:>5} ({:.2}%)\n", r.frames_changed, 100.0 * r.share_changed);
     s += &format!("interaction probabilities: max |Δp| {:.2e}, mean |Δp| {:.2e}\n", r.max_prob_diff, r.mean_prob_diff);
+    s += &format!("features: max |Δ| {:.2e} of the largest\n", r.max_feature_rel_diff);
     s += &format!("extractor median: f32 {:.2} ms, {dtype} {:.2} ms\n", r.extractor_ms_f32, r.extractor_ms_reduced);
     s += &format!("beam search median: f32 {:.2} ms, {dtype} {:.2} ms\n", r.beam_search_ms_f32, r.beam_search_ms_reduced);
     for e in &r.examples {

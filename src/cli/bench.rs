@@ -40,8 +40,8 @@ pub enum What {
     Model(ModelArgs),
     /// Real WebSocket streams against the server on loopback: latency, throughput, drops, RSS.
     Server(ServerArgs),
-    /// Reduced precision against f32 on synthetic frames: share of frames whose labels or
-    /// caption change, probability error, extractor time.
+    /// Reduced precision or another device against f32 on the CPU, on synthetic frames: share
+    /// of frames whose labels or caption change, probability and feature error, extractor time.
     Precision(PrecisionArgs),
 }
 
@@ -52,6 +52,10 @@ pub struct PrecisionArgs {
     pub weights: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "bf16")]
     pub dtype: BenchDtype,
+    /// Where the compared model runs: `cpu`, or `cuda` / `cuda:N` with `--dtype f32` (CUDA
+    /// against the CPU; bench/gpu.sh).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// Frames in all (sequences alternate between the source and target domain).
     #[arg(long, default_value_t = 200)]
     pub frames: usize,
@@ -190,6 +194,7 @@ fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
     let opts = crate::bench::precision::PrecisionOptions {
         weights: a.weights,
         dtype: a.dtype,
+        device: a.device,
         frames: a.frames,
         frames_per_sequence: a.frames_per_sequence,
         seed: a.seed,
