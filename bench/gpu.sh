@@ -120,7 +120,11 @@ mkdir -p "$work"
 failed=0
 for weights in weights "$work/crop" "$work/frame"; do
   echo "## CUDA against the CPU: bench precision --weights $weights --device $DEVICE --dtype f32 --frames $frames" | tee -a "$txt"
-  "$SURGSCENE_BIN" bench precision --weights "$weights" --device "$DEVICE" --dtype f32 --frames "$frames" --json > "$work/parity.json"
+  if ! "$SURGSCENE_BIN" bench precision --weights "$weights" --device "$DEVICE" --dtype f32 --frames "$frames" --json > "$work/parity.json" 2>> "$txt"; then
+    echo "  FAIL bench precision did not run (its error is above)" | tee -a "$txt"
+    failed=1
+    continue
+  fi
   # Trained weights leave clear margins: no answer may change. Random paper-width weights can tie.
   python3 - "$work/parity.json" "$weights" << 'PY' | tee -a "$txt" || failed=1
 import json, sys
