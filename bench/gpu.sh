@@ -87,7 +87,9 @@ if [[ -z "${SURGSCENE_BIN:-}" ]]; then
   fi
 fi
 if [[ "$SURGSCENE_BIN" == *.xz ]]; then
-  xz -dc "$SURGSCENE_BIN" > "${TMPDIR:-/tmp}/surgscene-gpu-bin"
+  # Python's lzma where the machine has no xz.
+  xz -dc "$SURGSCENE_BIN" > "${TMPDIR:-/tmp}/surgscene-gpu-bin" 2> /dev/null \
+    || python3 -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' "$SURGSCENE_BIN" "${TMPDIR:-/tmp}/surgscene-gpu-bin"
   chmod +x "${TMPDIR:-/tmp}/surgscene-gpu-bin"
   SURGSCENE_BIN="${TMPDIR:-/tmp}/surgscene-gpu-bin"
 fi
