@@ -143,8 +143,8 @@ simd_fn! {
 
 /// Whether bf16 outputs of 16 channels are rounded by `VCVTNEPS2BF16` (AVX512-BF16, which
 /// every AMX CPU has) instead of six integer vector operations (`amx::f32_to_bf16`). Those six
-/// and the nine multiply-adds share the same two 512-bit ports, so the rounding was 40 % of
-/// the ports' work for a bf16 output. The instruction gives the same bits for every finite
+/// and the nine multiply-adds share the same two 512-bit ports: by count, about a third of
+/// those ports' operations for a bf16 output. The instruction gives the same bits for every finite
 /// value but a denormal one, which it flushes to zero (the AMX products reading the map treat
 /// bf16 denormals as zero anyway), and it keeps NaNs quiet.
 #[cfg(target_arch = "x86_64")]
