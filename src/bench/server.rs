@@ -56,6 +56,8 @@ pub struct ServerBenchOptions {
     pub sessions: SessionStore,
     /// Precision of the in-process server's extractor (`serve --precision`).
     pub dtype: super::model::BenchDtype,
+    /// Where the in-process server's model runs (`model::device::open`).
+    pub device: String,
 }
 
 /// The in-process server's session log.
@@ -488,12 +490,12 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
             }
             None => {
                 let dir = o.weights.clone().unwrap_or_else(crate::model::mtl::default_weights_dir);
-                let mut model = crate::model::mtl::MtlModel::load(&dir, &candle_core::Device::Cpu)
+                let mut model = crate::model::mtl::MtlModel::load(&dir, &crate::model::device::open(&o.device)?)
                     .with_context(|| format!("loading the model from {}", dir.display()))?;
                 super::model::apply_dtype(&mut model, o.dtype)?;
                 node_classes = model.config.node_classes.clone();
                 model_info = json!({"name": model.config.name, "weights": dir.display().to_string(), "weights_hash": model.weights_hash,
-                    "variant": model.info().variant, "input": model.config.extractor.frame_size, "precision": model.info().precision});
+                    "variant": model.info().variant, "input": model.config.extractor.frame_size, "precision": model.info().precision, "device": model.info().device});
                 let data_dir = match &o.sessions {
                     SessionStore::Memory => None,
                     SessionStore::Folder(p) => Some(p.clone()),

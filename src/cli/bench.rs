@@ -174,6 +174,10 @@ pub struct ServerArgs {
     /// Precision of the in-process server's extractor (bf16: AMX, refused where missing).
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: BenchDtype,
+    /// Where the in-process server's model runs: `cpu`, or `cuda` / `cuda:N` in a build with
+    /// `--features cuda` (as `serve --device`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     #[arg(long)]
     pub json: bool,
 }
@@ -270,6 +274,7 @@ fn server(a: ServerArgs) -> anyhow::Result<()> {
             (None, false) => SessionStore::TempFolder,
         },
         dtype: a.dtype,
+        device: a.device,
     };
     print_report(&crate::bench::server::run(&opts)?, a.json, crate::bench::server::render_text)
 }
