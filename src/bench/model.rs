@@ -142,7 +142,7 @@ pub struct ModelBenchReport {
     /// Whether the compute workers were pinned to cores of their own (`SURGSCENE_PIN_THREADS`).
     pub threads_pinned: bool,
     /// Where the model ran: `cpu` or `cuda:N` (stage times on a GPU wait for its queue to
-    /// drain, `MtlModel::forward_batch`, so each stage is its own).
+    /// drain, `mtl::ms_on`, so each stage is its own).
     pub device: String,
     pub dtype: BenchDtype,
     pub iters: usize,

@@ -174,7 +174,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     crate::model::kernels::threads::configure(None, args.pin_threads)?;
     let weights = cfg.weights.clone().unwrap_or_else(default_weights_dir);
     let model = load_model(&weights, args.precision, &args.device).with_context(|| format!("loading the model from {}", weights.display()))?;
-    let (precision, device) = (model.info().precision, model.info().device);
+    let crate::protocol::ModelInfo { precision, device, .. } = model.info();
     crate::engine::warmup::warm_up_and_log(&*model, args.warmup_frames);
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async move {

@@ -244,7 +244,6 @@ pub struct MtlArgs {
     pub label_smoothing: f64,
 }
 
-
 /// Open a split and prepare its frames for `model`'s extractor.
 pub fn load_frames(root: &Path, split: &str, model: &MtlModel, limit: Option<usize>) -> anyhow::Result<Vec<TrainFrame>> {
     load_frames_every(root, split, model, limit, 1)

@@ -249,7 +249,7 @@ unsafe fn pixels<const BY_INSTRUCTION: bool, const C: usize, const RES: u8, cons
     }
 }
 
-/// Store 16 values as bf16 at `dst`, rounded by `VCVTNEPS2BF16` when `BY_INSTRUCTION` (and
+/// Store `N` values as bf16 at `dst`, rounded by `VCVTNEPS2BF16` when `BY_INSTRUCTION` (and
 /// `N == 16`), else by `amx::f32_to_bf16`.
 ///
 /// # Safety
@@ -342,7 +342,8 @@ const RELU_ON: u8 = 2;
 
 impl Kernel {
     /// `N` residual values at `o`, where `RES` says which residual the kernel has (`ANY`: as
-    /// `self.res` says).
+    /// `self.res` says). With `RES` fixed the variant is known, so `ResidualPtr::lane` reads it
+    /// without a branch.
     ///
     /// # Safety
     /// In bounds; a `RES` other than `ANY` matches `self.res`.
@@ -351,10 +352,8 @@ impl Kernel {
         // SAFETY: the contract.
         unsafe {
             match (RES, self.res) {
-                (RES_NONE, _) => None,
-                (RES_F32, Some(ResidualPtr::F32(p))) => Some(lane::<N>(p, o)),
-                (RES_BF16, Some(ResidualPtr::Bf16(p))) => Some(p.add(o).cast::<[u16; N]>().read_unaligned().map(bf16_to_f32)),
-                (ANY, r) => r.map(|r| r.lane::<N>(o)),
+                (RES_NONE, _) | (ANY, None) => None,
+                (RES_F32, Some(r @ ResidualPtr::F32(_))) | (RES_BF16, Some(r @ ResidualPtr::Bf16(_))) | (ANY, Some(r)) => Some(r.lane::<N>(o)),
                 _ => std::hint::unreachable_unchecked(),
             }
         }
