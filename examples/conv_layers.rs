@@ -10,6 +10,8 @@
 //! RAYON_NUM_THREADS=2 cargo run --release --example conv_layers -- crop [iters]
 //! ```
 //!
+//! `CONV_LAYERS_BATCH=N` runs every layer on N images at once (six crops: `crop` with `N=6`).
+//!
 //! `crop`: the paper crop variant's trunk instead (CIFAR-stem ResNet18 on one 224×224 crop,
 //! stride 1 until layer 2); its CBS blurs are not convolutions of this table.
 
@@ -74,18 +76,19 @@ fn main() -> anyhow::Result<()> {
         ("l4 3x3/1", 512, 512, 3, 1, 1, h4 / 8, w4 / 8, 3),
     ];
     let layers = if crop { crop_layers } else { frame_layers };
+    let batch: usize = std::env::var("CONV_LAYERS_BATCH").ok().map(|v| v.parse()).transpose()?.unwrap_or(1);
     let stat = if std::env::var("CONV_LAYERS_STAT").is_ok_and(|s| s == "min") { "min" } else { "median" };
-    println!("{w}x{h}, {} threads, {stat} of {iters}", rayon::current_num_threads());
+    println!("{batch} × {w}x{h}, {} threads, {stat} of {iters}", rayon::current_num_threads());
     println!("{:<12} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "layer", "count", "GFLOP", "f32 ms", "direct ms", "bf16 ms", "f32 GF/s", "bf16 GF/s", "round ms");
     let (mut tot32, mut totd, mut tot16, mut totg) = (0.0, 0.0, 0.0, 0.0);
     for (name, cin, cout, k, s, p, ih, iw, count) in layers {
-        let x = Tensor::randn(0f32, 1f32, (1, cin, ih, iw), &Device::Cpu)?;
+        let x = Tensor::randn(0f32, 1f32, (batch, cin, ih, iw), &Device::Cpu)?;
         let wt = Tensor::randn(0f32, 0.1f32, (cout, cin, k, k), &Device::Cpu)?;
         let b = Tensor::zeros(cout, candle_core::DType::F32, &Device::Cpu)?;
         let xin = PaddedNhwc::from_nchw(&x, p.max(1))?;
         let mut conv = ConvWeights::from_oihw(&wt, Some(&b), s, p)?;
         let (oh, ow) = conv.out_size(ih, iw)?;
-        let gflop = 2.0 * (oh * ow * cout * cin * k * k) as f64 / 1e9;
+        let gflop = 2.0 * (batch * oh * ow * cout * cin * k * k) as f64 / 1e9;
         let ep = Epilogue { residual: None, relu: true };
         let mut direct = conv.clone();
         direct.disable_winograd();

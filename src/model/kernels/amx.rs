@@ -169,15 +169,21 @@ mod ops {
 
     /// One K step: load A0 (and A1 if `two_m`) with row stride `a_stride` bytes, B0 (and B1
     /// if `two_n`, 64-byte rows), and accumulate the products.
+    ///
+    /// The B tiles are loaded with `TILELOADDT1`, the non-temporal hint: a weight tile is used
+    /// once per unit and comes back only a whole K loop later, while the lines of an A tile are
+    /// read again within a few steps (chunk `j + Cin/32` of a segment is chunk `j` one pixel
+    /// on). Kept out of L1, the weights stop evicting them: −5 to −17 % on most 3×3 convs of
+    /// both trunks, bit-identical (docs/PERFORMANCE.md, log entry 69).
     #[inline(always)]
     pub unsafe fn step(a0: *const u16, a1: *const u16, a_stride: usize, b0: *const u16, b1: *const u16, two_m: bool, two_n: bool) {
         match (two_m, two_n) {
             (true, true) => asm!(
                 "tileloadd tmm4, [{a0} + {sa}*1]",
-                "tileloadd tmm6, [{b0} + {sb}*1]",
+                "tileloaddt1 tmm6, [{b0} + {sb}*1]",
                 "tileloadd tmm5, [{a1} + {sa}*1]",
                 "tdpbf16ps tmm0, tmm4, tmm6",
-                "tileloadd tmm7, [{b1} + {sb}*1]",
+                "tileloaddt1 tmm7, [{b1} + {sb}*1]",
                 "tdpbf16ps tmm2, tmm5, tmm6",
                 "tdpbf16ps tmm1, tmm4, tmm7",
                 "tdpbf16ps tmm3, tmm5, tmm7",
@@ -187,7 +193,7 @@ mod ops {
             ),
             (true, false) => asm!(
                 "tileloadd tmm4, [{a0} + {sa}*1]",
-                "tileloadd tmm6, [{b0} + {sb}*1]",
+                "tileloaddt1 tmm6, [{b0} + {sb}*1]",
                 "tileloadd tmm5, [{a1} + {sa}*1]",
                 "tdpbf16ps tmm0, tmm4, tmm6",
                 "tdpbf16ps tmm2, tmm5, tmm6",
@@ -197,8 +203,8 @@ mod ops {
             ),
             (false, true) => asm!(
                 "tileloadd tmm4, [{a0} + {sa}*1]",
-                "tileloadd tmm6, [{b0} + {sb}*1]",
-                "tileloadd tmm7, [{b1} + {sb}*1]",
+                "tileloaddt1 tmm6, [{b0} + {sb}*1]",
+                "tileloaddt1 tmm7, [{b1} + {sb}*1]",
                 "tdpbf16ps tmm0, tmm4, tmm6",
                 "tdpbf16ps tmm1, tmm4, tmm7",
                 a0 = in(reg) a0, b0 = in(reg) b0, b1 = in(reg) b1,
@@ -207,7 +213,7 @@ mod ops {
             ),
             (false, false) => asm!(
                 "tileloadd tmm4, [{a0} + {sa}*1]",
-                "tileloadd tmm6, [{b0} + {sb}*1]",
+                "tileloaddt1 tmm6, [{b0} + {sb}*1]",
                 "tdpbf16ps tmm0, tmm4, tmm6",
                 a0 = in(reg) a0, b0 = in(reg) b0,
                 sa = in(reg) a_stride, sb = in(reg) 64usize,
