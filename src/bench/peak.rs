@@ -8,6 +8,7 @@
 //! - AMX bf16: a 2×2-tile `TDPBF16PS` micro-kernel that reloads its A and B tiles from L1 each
 //!   step (`TILELOADD`), after asking Linux for the tile state (`arch_prctl(ARCH_REQ_XCOMP_PERM,
 //!   XFEATURE_XTILEDATA)`). It is the ceiling of any AMX bf16 matmul on this core, not a matmul.
+//!   Its tiles hold dense non-zero values: on zero tiles the same loop runs ≈ 20 % faster.
 //!
 //! A peak that cannot be measured here (no such ISA, OS refused the tile state, not x86-64)
 //! is reported with `gflops: None` and the reason — never an assumed number.
@@ -163,6 +164,19 @@ mod x86 {
     /// FLOPs of one TDPBF16PS on 16×64-byte tiles: 16 × 16 × 32 multiply-adds.
     pub const FLOP_PER_TDP: f64 = 2.0 * 16.0 * 16.0 * 32.0;
 
+    /// Four 1 KB tiles of bf16 values `±[0.5, 1)` from a fixed linear congruential sequence.
+    pub(super) fn random_bf16_tiles() -> [u8; 4 * 1024] {
+        let mut bytes = [0u8; 4 * 1024];
+        let mut state: u32 = 0x2545_f491;
+        for pair in bytes.chunks_exact_mut(2) {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            let magnitude = 0.5 + (state >> 9) as f32 / (1u32 << 24) as f32;
+            let value = if state & 1 == 0 { magnitude } else { -magnitude };
+            pair.copy_from_slice(&((value.to_bits() >> 16) as u16).to_le_bytes());
+        }
+        bytes
+    }
+
     /// 2×2 register-blocked bf16 micro-kernel: per step load 2 A and 2 B tiles, 4 TDPBF16PS.
     ///
     /// # Safety
@@ -173,8 +187,11 @@ mod x86 {
         for t in 0..8 {
             cfg.set(t, 16, 64);
         }
-        // Zero bf16 inputs: the rate of TDPBF16PS does not depend on the values.
-        let data = TileData([0; 4 * 1024]);
+        // Dense pseudo-random bf16 operands in ±[0.5, 1), none of them zero. The rate of
+        // TDPBF16PS depends on the values: on all-zero tiles this loop read 6.0–6.1 TFLOP/s on
+        // 2 threads, on these 4.8–5.0 in the same minutes (docs/PERFORMANCE.md, log entry 70),
+        // so zero tiles would give a ceiling no real matmul reaches.
+        let data = TileData(random_bf16_tiles());
         let base = data.0.as_ptr();
         asm!(
             "ldtilecfg [{cfg}]",
@@ -233,7 +250,7 @@ pub fn fp32_fma_peak(o: PeakOptions) -> Peak {
 
 /// AMX bf16 micro-kernel rate, where the CPU and the OS allow tiles.
 pub fn amx_bf16_peak(o: PeakOptions) -> Peak {
-    const WHAT: &str = "AMX bf16 micro-kernel (2x2 tiles, TDPBF16PS + TILELOADD from L1)";
+    const WHAT: &str = "AMX bf16 micro-kernel (2x2 tiles, TDPBF16PS + TILELOADD from L1, random operands)";
     #[cfg(target_arch = "x86_64")]
     {
         if let Err(e) = crate::model::kernels::amx::available() {
@@ -310,6 +327,18 @@ mod tests {
             Some(g) => assert!(g > 1.0 && p.note.is_none(), "{p:?}"),
             None => assert!(!p.note.as_deref().unwrap_or("").is_empty(), "{p:?}"),
         }
+    }
+
+    /// The AMX ceiling is measured on values a matmul could hold, not on zeros (which run faster).
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_amx_tiles_hold_dense_non_zero_values() {
+        let bytes = x86::random_bf16_tiles();
+        let values: Vec<f32> = bytes.chunks_exact(2).map(|p| f32::from_bits((u16::from_le_bytes([p[0], p[1]]) as u32) << 16)).collect();
+        assert!(values.iter().all(|v| (0.5..=1.0).contains(&v.abs())), "a value outside ±[0.5, 1]");
+        let negative = values.iter().filter(|v| **v < 0.0).count();
+        assert!((values.len() / 3..2 * values.len() / 3).contains(&negative), "{negative} of {} negative", values.len());
+        assert_eq!(bytes, x86::random_bf16_tiles(), "the same tiles every run");
     }
 
     #[test]
