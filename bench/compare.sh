@@ -33,8 +33,8 @@ fi
 WORKDIR="${WORKDIR:-/tmp/surgscene-compare}"
 mkdir -p "$WORKDIR"
 
-# The paper's widths, randomly initialised (reference initialisation), seed 1: timing does not
-# depend on the values, and both sides read these exact files.
+# The paper's widths, randomly initialised (reference initialisation), seed 1, and both sides
+# read these exact files (AMX products run faster on zeros, so the values matter a little).
 [[ -f "$WORKDIR/crop/model.safetensors" ]] || "$SURGSCENE" init --variant crop --seed 1 --out "$WORKDIR/crop"
 [[ -f "$WORKDIR/frame/model.safetensors" ]] || "$SURGSCENE" init --variant frame --seed 1 --out "$WORKDIR/frame"
 
