@@ -173,8 +173,9 @@ mod ops {
     /// The B tiles are loaded with `TILELOADDT1`, the non-temporal hint: a weight tile is used
     /// once per unit and comes back only a whole K loop later, while the lines of an A tile are
     /// read again within a few steps (chunk `j + Cin/32` of a segment is chunk `j` one pixel
-    /// on). Kept out of L1, the weights stop evicting them: −5 to −17 % on most 3×3 convs of
-    /// both trunks, bit-identical (docs/PERFORMANCE.md, log entry 69).
+    /// on). Kept out of L1, the weights stop evicting them: most 3×3 convs of the crop trunk
+    /// 7–17 % faster alone, the frame trunk's extractor 5–8 %, bit-identical (docs/PERFORMANCE.md,
+    /// log entry 69).
     #[inline(always)]
     pub unsafe fn step(a0: *const u16, a1: *const u16, a_stride: usize, b0: *const u16, b1: *const u16, two_m: bool, two_n: bool) {
         match (two_m, two_n) {
