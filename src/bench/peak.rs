@@ -164,7 +164,8 @@ mod x86 {
     /// FLOPs of one TDPBF16PS on 16×64-byte tiles: 16 × 16 × 32 multiply-adds.
     pub const FLOP_PER_TDP: f64 = 2.0 * 16.0 * 16.0 * 32.0;
 
-    /// Four 1 KB tiles of bf16 values `±[0.5, 1)` from a fixed linear congruential sequence.
+    /// Four 1 KB tiles of bf16 values with magnitudes in `[0.5, 1)` from a fixed linear
+    /// congruential sequence; the sign is the sequence's lowest bit, which alternates.
     pub(super) fn random_bf16_tiles() -> [u8; 4 * 1024] {
         let mut bytes = [0u8; 4 * 1024];
         let mut state: u32 = 0x2545_f491;
@@ -187,7 +188,7 @@ mod x86 {
         for t in 0..8 {
             cfg.set(t, 16, 64);
         }
-        // Dense pseudo-random bf16 operands in ±[0.5, 1), none of them zero. The rate of
+        // Dense pseudo-random bf16 operands, magnitudes in [0.5, 1), none of them zero. The rate of
         // TDPBF16PS depends on the values: on all-zero tiles this loop read 6.0–6.1 TFLOP/s on
         // 2 threads, on these 4.8–5.0 in the same minutes (docs/PERFORMANCE.md, log entry 70),
         // so zero tiles would give a ceiling no real matmul reaches.
