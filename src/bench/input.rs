@@ -40,7 +40,9 @@ impl Encoding {
 pub struct BenchFrame {
     pub width: u32,
     pub height: u32,
-    pub encoded: Vec<u8>,
+    /// Shared, so that sending it costs what a client holding its frame pays: a fresh 4 MB
+    /// copy per send (a PPM frame) would put ≈ 2 ms of page faults into the measured wire.
+    pub encoded: axum::body::Bytes,
     pub encoding: Encoding,
     pub boxes: Vec<BoxInput>,
 }
@@ -105,7 +107,7 @@ pub fn synthetic_frame(
         Encoding::Png => frame.image.write_to(&mut std::io::Cursor::new(&mut encoded), image::ImageFormat::Png)?,
         Encoding::Ppm => encoded = encode_ppm(&frame.image),
     }
-    Ok(BenchFrame { width, height, encoded, encoding, boxes })
+    Ok(BenchFrame { width, height, encoded: encoded.into(), encoding, boxes })
 }
 
 /// Parse `WxH` (e.g. `1280x1024`).
