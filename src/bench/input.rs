@@ -10,8 +10,12 @@ use crate::protocol::BoxInput;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Encoding {
-    /// JPEG quality 90 (what a video pipeline sends).
+    /// JPEG quality 90, chroma at full resolution (4:4:4, `image`'s encoder): the most a
+    /// decoder has to do at this quality.
     Jpeg,
+    /// JPEG quality 90 with chroma halved both ways (4:2:0), what OpenCV's `imencode` and the
+    /// browsers' canvas encoders write by default: half the coefficients of 4:4:4 to decode.
+    Jpeg420,
     /// JPEG quality 90 with a restart marker at every MCU row, as `cjpeg -restart 1` writes
     /// it: the server decodes it in strips on all threads (`server::jpeg_strips`).
     #[serde(rename = "jpeg-restart")]
@@ -28,6 +32,7 @@ impl Encoding {
     pub fn name(self) -> &'static str {
         match self {
             Encoding::Jpeg => "jpeg",
+            Encoding::Jpeg420 => "jpeg420",
             Encoding::JpegRestart => "jpeg-restart",
             Encoding::Png => "png",
             Encoding::Ppm => "ppm",
@@ -103,6 +108,12 @@ pub fn synthetic_frame(
     let mut encoded = Vec::new();
     match encoding {
         Encoding::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut encoded, 90).encode_image(&frame.image)?,
+        Encoding::Jpeg420 => {
+            let (w, h) = (u16::try_from(width)?, u16::try_from(height)?);
+            let mut encoder = jpeg_encoder::Encoder::new(&mut encoded, 90);
+            encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::R_4_2_0);
+            encoder.encode(frame.image.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)?;
+        }
         Encoding::JpegRestart => encoded = crate::server::jpeg_strips::encode_with_restart_rows(&frame.image, 90)?,
         Encoding::Png => frame.image.write_to(&mut std::io::Cursor::new(&mut encoded), image::ImageFormat::Png)?,
         Encoding::Ppm => encoded = encode_ppm(&frame.image),
@@ -133,6 +144,32 @@ mod tests {
         for e in Encoding::value_variants() {
             assert_eq!(e.to_possible_value().unwrap().get_name(), e.name());
             assert_eq!(serde_json::to_value(e).unwrap(), e.name());
+        }
+    }
+
+    /// Every encoding decodes through the server's own check and decoder to the frame's size,
+    /// and `jpeg420` really is 4:2:0 (the luma's sampling factors 2 × 2 in the frame header)
+    /// where `jpeg` is 4:4:4.
+    #[test]
+    fn every_encoding_decodes_in_the_server_and_the_jpegs_have_their_sampling() {
+        use clap::ValueEnum;
+        let limits = crate::server::limits::Limits::default();
+        for &e in Encoding::value_variants() {
+            let f = synthetic_frame(160, 128, 2, e, 5, 0, &classes()).unwrap();
+            let checked = crate::server::limits::check_image(&f.encoded, &limits).unwrap_or_else(|err| panic!("{}: {}", e.name(), err.message));
+            let img = crate::server::limits::decode(&checked, &limits).unwrap_or_else(|err| panic!("{}: {}", e.name(), err.message));
+            assert_eq!(img.dimensions(), (160, 128), "{}", e.name());
+            let luma_sampling = |bytes: &[u8]| {
+                let sof = bytes.windows(2).position(|w| w == [0xff, 0xc0]).expect("a baseline frame header");
+                // FFC0, length (2), precision, height (2), width (2), components, then the first
+                // component's id and its sampling byte (H << 4 | V).
+                bytes[sof + 11]
+            };
+            match e {
+                Encoding::Jpeg | Encoding::JpegRestart => assert_eq!(luma_sampling(&f.encoded), 0x11, "{}", e.name()),
+                Encoding::Jpeg420 => assert_eq!(luma_sampling(&f.encoded), 0x22),
+                Encoding::Png | Encoding::Ppm => {}
+            }
         }
     }
 
