@@ -29,6 +29,17 @@ pub enum BenchDtype {
     Bf16,
 }
 
+impl BenchDtype {
+    /// The name `--dtype` takes and the JSON reports (`bf16`).
+    pub fn name(self) -> &'static str {
+        match self {
+            BenchDtype::F32 => "f32",
+            BenchDtype::F16 => "f16",
+            BenchDtype::Bf16 => "bf16",
+        }
+    }
+}
+
 /// What to run. `weights: None` with `variant: Some(_)` benches a randomly initialised model
 /// of the paper's widths (so any variant and size can be measured without trained weights).
 #[derive(Debug, Clone)]
@@ -417,12 +428,12 @@ pub fn render_text(r: &ModelBenchReport) -> String {
         r.model.name, r.model.variant, r.model.weights, r.model.input[0], r.model.input[1], r.model.boxes, r.frame[0], r.frame[1], r.encoding.name(), r.encoded_bytes
     );
     s += &format!(
-        "cpu: {} | device {} | threads {}{} | dtype {:?} | {} iterations after {} warm-up\n",
+        "cpu: {} | device {} | threads {}{} | dtype {} | {} iterations after {} warm-up\n",
         r.cpu,
         r.device,
         r.threads,
         if r.threads_pinned { " (pinned)" } else { "" },
-        r.dtype,
+        r.dtype.name(),
         r.iters,
         r.warmup
     );
@@ -458,4 +469,19 @@ pub fn render_text(r: &ModelBenchReport) -> String {
         super::rss::mib(r.model.weights_bytes)
     );
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::BenchDtype;
+
+    /// The text report names a dtype as `--dtype` and the JSON do.
+    #[test]
+    fn dtype_names_are_the_flag_values_and_the_json_ones() {
+        use clap::ValueEnum;
+        for d in BenchDtype::value_variants() {
+            assert_eq!(d.to_possible_value().unwrap().get_name(), d.name());
+            assert_eq!(serde_json::to_value(d).unwrap(), d.name());
+        }
+    }
 }

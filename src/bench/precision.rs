@@ -192,8 +192,8 @@ fn compare(a: &Report, b: &Report, r: &mut PrecisionReport, prob_sum: &mut f64, 
 pub fn render_text(r: &PrecisionReport) -> String {
     let pct = |n: usize| 100.0 * n as f64 / r.frames.max(1) as f64;
     let dtype = match r.device.as_str() {
-        "cpu" => format!("{:?}", r.dtype).to_lowercase(),
-        d => format!("{:?} on {d}", r.dtype).to_lowercase(),
+        "cpu" => r.dtype.name().to_string(),
+        d => format!("{} on {d}", r.dtype.name()),
     };
     let mut s = format!("{dtype} vs f32 on the CPU, {} synthetic frames ({} edges), weights {}\n", r.frames, r.edges, r.weights);
     s += &format!("frames with a changed label:   {:>5} ({:.2}%)\n", r.frames_label_changed, pct(r.frames_label_changed));
