@@ -20,6 +20,10 @@ pub enum Encoding {
     /// it: the server decodes it in strips on all threads (`server::jpeg_strips`).
     #[serde(rename = "jpeg-restart")]
     JpegRestart,
+    /// `jpeg420` with a restart marker at every MCU row: what OpenCV writes with
+    /// `IMWRITE_JPEG_RST_INTERVAL`, decoded in strips like `jpeg-restart`.
+    #[serde(rename = "jpeg420-restart")]
+    Jpeg420Restart,
     /// PNG (the EndoVis18 files).
     Png,
     /// Binary PPM (P6): raw 8-bit RGB behind a one-line header, nothing to decode (a capture
@@ -34,6 +38,7 @@ impl Encoding {
             Encoding::Jpeg => "jpeg",
             Encoding::Jpeg420 => "jpeg420",
             Encoding::JpegRestart => "jpeg-restart",
+            Encoding::Jpeg420Restart => "jpeg420-restart",
             Encoding::Png => "png",
             Encoding::Ppm => "ppm",
         }
@@ -115,6 +120,9 @@ pub fn synthetic_frame(
             encoder.encode(frame.image.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)?;
         }
         Encoding::JpegRestart => encoded = crate::server::jpeg_strips::encode_with_restart_rows(&frame.image, 90)?,
+        Encoding::Jpeg420Restart => {
+            encoded = crate::server::jpeg_strips::encode_with_restart_rows_sampled(&frame.image, 90, crate::server::jpeg_strips::ChromaSampling::Half)?
+        }
         Encoding::Png => frame.image.write_to(&mut std::io::Cursor::new(&mut encoded), image::ImageFormat::Png)?,
         Encoding::Ppm => encoded = encode_ppm(&frame.image),
     }
@@ -147,9 +155,9 @@ mod tests {
         }
     }
 
-    /// Every encoding decodes through the server's own check and decoder to the frame's size,
-    /// and `jpeg420` really is 4:2:0 (the luma's sampling factors 2 × 2 in the frame header)
-    /// where `jpeg` is 4:4:4.
+    /// Every encoding decodes through the server's own check and decoder to the frame's size;
+    /// the 4:2:0 ones really are (the luma's sampling factors 2 × 2 in the frame header) where
+    /// the others are 4:4:4; exactly the restart ones can be decoded in strips.
     #[test]
     fn every_encoding_decodes_in_the_server_and_the_jpegs_have_their_sampling() {
         use clap::ValueEnum;
@@ -165,9 +173,12 @@ mod tests {
                 // component's id and its sampling byte (H << 4 | V).
                 bytes[sof + 11]
             };
+            // The restart encodings are the ones the server can cut into strips.
+            let strips = crate::server::jpeg_strips::layout(&f.encoded).is_some();
+            assert_eq!(strips, matches!(e, Encoding::JpegRestart | Encoding::Jpeg420Restart), "{}: strip layout", e.name());
             match e {
                 Encoding::Jpeg | Encoding::JpegRestart => assert_eq!(luma_sampling(&f.encoded), 0x11, "{}", e.name()),
-                Encoding::Jpeg420 => assert_eq!(luma_sampling(&f.encoded), 0x22),
+                Encoding::Jpeg420 | Encoding::Jpeg420Restart => assert_eq!(luma_sampling(&f.encoded), 0x22, "{}", e.name()),
                 Encoding::Png | Encoding::Ppm => {}
             }
         }

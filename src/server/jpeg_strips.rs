@@ -40,17 +40,36 @@ const MIN_INTERVALS_PER_STRIP: [usize; 2] = [2, 8];
 /// Strips decoded with context rows land here first (their own rows are then copied out).
 static STRIP_PIXELS: BufferPool<u8> = BufferPool::bounded(8, 16 << 20);
 
+/// How a JPEG written here samples its chroma.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChromaSampling {
+    /// 4:4:4, as `image`'s encoder writes it: MCUs of 8 × 8 pixels.
+    Full,
+    /// 4:2:0, halved both ways, as OpenCV and the browsers write it: MCUs of 16 × 16 pixels.
+    Half,
+}
+
 /// The client's side: a JPEG of `img` with a restart marker at the start of every MCU row (as
 /// `cjpeg -restart 1` writes it), 4:4:4 like `image`'s encoder, so that [`decode`] can split it
 /// into strips. The markers cost ≈ 0.2 % of the file (log entry 62). Used by the benchmarks'
 /// `--encoding jpeg-restart` and the `serve --demo` source.
 pub fn encode_with_restart_rows(img: &image::RgbImage, quality: u8) -> anyhow::Result<Vec<u8>> {
+    encode_with_restart_rows_sampled(img, quality, ChromaSampling::Full)
+}
+
+/// [`encode_with_restart_rows`] with the chroma sampled as `chroma` (the benchmarks'
+/// `--encoding jpeg420-restart`: what OpenCV writes with `IMWRITE_JPEG_RST_INTERVAL`).
+pub fn encode_with_restart_rows_sampled(img: &image::RgbImage, quality: u8, chroma: ChromaSampling) -> anyhow::Result<Vec<u8>> {
     let (w, h) = (u16::try_from(img.width())?, u16::try_from(img.height())?);
     let mut out = Vec::new();
     let mut encoder = jpeg_encoder::Encoder::new(&mut out, quality);
-    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::R_4_4_4);
-    // One 8×8 MCU per 8 columns at 4:4:4: a marker every row of them.
-    encoder.set_restart_interval(w.div_ceil(8));
+    let (factor, mcu_width) = match chroma {
+        ChromaSampling::Full => (jpeg_encoder::SamplingFactor::R_4_4_4, 8),
+        ChromaSampling::Half => (jpeg_encoder::SamplingFactor::R_4_2_0, 16),
+    };
+    encoder.set_sampling_factor(factor);
+    // A marker every row of MCUs.
+    encoder.set_restart_interval(w.div_ceil(mcu_width));
     encoder.encode(img.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)?;
     Ok(out)
 }
