@@ -5,6 +5,7 @@
 
 use crate::data::synth::{Domain, ImageFormat, SequenceRenderer, SynthConfig};
 use crate::protocol::BoxInput;
+use crate::server::jpeg_strips::{self, ChromaSampling};
 
 /// Wire encoding of the benchmark frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -113,16 +114,9 @@ pub fn synthetic_frame(
     let mut encoded = Vec::new();
     match encoding {
         Encoding::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut encoded, 90).encode_image(&frame.image)?,
-        Encoding::Jpeg420 => {
-            let (w, h) = (u16::try_from(width)?, u16::try_from(height)?);
-            let mut encoder = jpeg_encoder::Encoder::new(&mut encoded, 90);
-            encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::R_4_2_0);
-            encoder.encode(frame.image.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)?;
-        }
-        Encoding::JpegRestart => encoded = crate::server::jpeg_strips::encode_with_restart_rows(&frame.image, 90)?,
-        Encoding::Jpeg420Restart => {
-            encoded = crate::server::jpeg_strips::encode_with_restart_rows_sampled(&frame.image, 90, crate::server::jpeg_strips::ChromaSampling::Half)?
-        }
+        Encoding::JpegRestart => encoded = jpeg_strips::encode_with_restart_rows(&frame.image, 90)?,
+        Encoding::Jpeg420 => encoded = jpeg_strips::encode_jpeg(&frame.image, 90, ChromaSampling::Half, false)?,
+        Encoding::Jpeg420Restart => encoded = jpeg_strips::encode_jpeg(&frame.image, 90, ChromaSampling::Half, true)?,
         Encoding::Png => frame.image.write_to(&mut std::io::Cursor::new(&mut encoded), image::ImageFormat::Png)?,
         Encoding::Ppm => encoded = encode_ppm(&frame.image),
     }
@@ -148,11 +142,7 @@ mod tests {
 
     #[test]
     fn encoding_names_are_the_flag_values_and_the_json_ones() {
-        use clap::ValueEnum;
-        for e in Encoding::value_variants() {
-            assert_eq!(e.to_possible_value().unwrap().get_name(), e.name());
-            assert_eq!(serde_json::to_value(e).unwrap(), e.name());
-        }
+        crate::bench::tests::names_are_the_flag_values_and_the_json_ones(|e: &Encoding| e.name());
     }
 
     /// Every encoding decodes through the server's own check and decoder to the frame's size;
@@ -174,7 +164,7 @@ mod tests {
                 bytes[sof + 11]
             };
             // The restart encodings are the ones the server can cut into strips.
-            let strips = crate::server::jpeg_strips::layout(&f.encoded).is_some();
+            let strips = jpeg_strips::layout(&f.encoded).is_some();
             assert_eq!(strips, matches!(e, Encoding::JpegRestart | Encoding::Jpeg420Restart), "{}: strip layout", e.name());
             match e {
                 Encoding::Jpeg | Encoding::JpegRestart => assert_eq!(luma_sampling(&f.encoded), 0x11, "{}", e.name()),

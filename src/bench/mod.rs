@@ -20,3 +20,15 @@ pub fn cpu_model() -> String {
         .and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string()))
         .unwrap_or_else(|| "unknown CPU".into())
 }
+
+#[cfg(test)]
+pub(crate) mod tests {
+    /// Every variant's `name` (what the text reports print) is its `--flag` value and its JSON
+    /// value, so a report can be pasted back as a command line.
+    pub(crate) fn names_are_the_flag_values_and_the_json_ones<T: clap::ValueEnum + serde::Serialize>(name: impl Fn(&T) -> &'static str) {
+        for v in T::value_variants() {
+            assert_eq!(v.to_possible_value().expect("no skipped variants").get_name(), name(v));
+            assert_eq!(serde_json::to_value(v).expect("serialises"), name(v));
+        }
+    }
+}

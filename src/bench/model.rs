@@ -478,10 +478,6 @@ mod tests {
     /// The text report names a dtype as `--dtype` and the JSON do.
     #[test]
     fn dtype_names_are_the_flag_values_and_the_json_ones() {
-        use clap::ValueEnum;
-        for d in BenchDtype::value_variants() {
-            assert_eq!(d.to_possible_value().unwrap().get_name(), d.name());
-            assert_eq!(serde_json::to_value(d).unwrap(), d.name());
-        }
+        crate::bench::tests::names_are_the_flag_values_and_the_json_ones(|d: &BenchDtype| d.name());
     }
 }

@@ -54,12 +54,13 @@ pub enum ChromaSampling {
 /// into strips. The markers cost ≈ 0.2 % of the file (log entry 62). Used by the benchmarks'
 /// `--encoding jpeg-restart` and the `serve --demo` source.
 pub fn encode_with_restart_rows(img: &image::RgbImage, quality: u8) -> anyhow::Result<Vec<u8>> {
-    encode_with_restart_rows_sampled(img, quality, ChromaSampling::Full)
+    encode_jpeg(img, quality, ChromaSampling::Full, true)
 }
 
-/// [`encode_with_restart_rows`] with the chroma sampled as `chroma` (the benchmarks'
-/// `--encoding jpeg420-restart`: what OpenCV writes with `IMWRITE_JPEG_RST_INTERVAL`).
-pub fn encode_with_restart_rows_sampled(img: &image::RgbImage, quality: u8, chroma: ChromaSampling) -> anyhow::Result<Vec<u8>> {
+/// A baseline JPEG of `img` with its chroma sampled as `chroma`, and a restart marker at the
+/// start of every MCU row where `restart_every_row` (what OpenCV writes with
+/// `IMWRITE_JPEG_RST_INTERVAL`): the benchmarks' `--encoding jpeg420`, `jpeg420-restart`.
+pub fn encode_jpeg(img: &image::RgbImage, quality: u8, chroma: ChromaSampling, restart_every_row: bool) -> anyhow::Result<Vec<u8>> {
     let (w, h) = (u16::try_from(img.width())?, u16::try_from(img.height())?);
     let mut out = Vec::new();
     let mut encoder = jpeg_encoder::Encoder::new(&mut out, quality);
@@ -68,8 +69,9 @@ pub fn encode_with_restart_rows_sampled(img: &image::RgbImage, quality: u8, chro
         ChromaSampling::Half => (jpeg_encoder::SamplingFactor::R_4_2_0, 16),
     };
     encoder.set_sampling_factor(factor);
-    // A marker every row of MCUs.
-    encoder.set_restart_interval(w.div_ceil(mcu_width));
+    if restart_every_row {
+        encoder.set_restart_interval(w.div_ceil(mcu_width));
+    }
     encoder.encode(img.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)?;
     Ok(out)
 }
