@@ -279,7 +279,7 @@ async fn run_stream(
                     let header = json!({"type": "frame", "seq": seq, "boxes": f.boxes});
                     sent_at.lock().expect("sent_at").push(Instant::now());
                     tx.send(Message::Text(header.to_string().into())).await?;
-                    tx.send(Message::Binary(f.encoded.clone().into())).await?;
+                    tx.send(Message::Binary(f.encoded.clone())).await?;
                     seq += 1;
                     sent_count.store(seq, Ordering::Release);
                     milestones.sent_one();
