@@ -25,6 +25,12 @@ pub const DB_FILE: &str = "sessions.sqlite3";
 /// How long a connection waits for another one's lock before failing.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// The server's connection keeps at most this many KiB of database pages cached (SQLite's
+/// default is 2 MB). It appends frames and reads a session's rows once for a report, so a page
+/// is rarely wanted twice; a full cache held ≈ 2 MB more of the server's memory after
+/// ≈ 5,000 frames than at 1,000 (docs/PERFORMANCE.md, log entry 82). The OS caches the file.
+const PAGE_CACHE_KIB: u32 = 256;
+
 /// A session's row: identity, times and counters.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StoredSession {
@@ -107,7 +113,7 @@ impl Store {
         if !mode.eq_ignore_ascii_case("wal") {
             tracing::warn!(database = %location, mode, "session database is not in WAL mode");
         }
-        conn.execute_batch("PRAGMA synchronous = NORMAL;").map_err(sql)?;
+        conn.execute_batch(&format!("PRAGMA synchronous = NORMAL; PRAGMA cache_size = -{PAGE_CACHE_KIB};")).map_err(sql)?;
         Self::finish_open(Location::File(path.to_path_buf()), conn)
     }
 
@@ -381,4 +387,18 @@ fn raw_frame_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<RawFrame> {
         edges: r.get(8)?,
         total_ms: r.get(9)?,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The cap is set on the server's file connection (SQLite reports a KiB limit as negative).
+    #[test]
+    fn the_file_store_caps_its_page_cache() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open_dir(dir.path()).unwrap();
+        let pages: i64 = store.writer().query_row("PRAGMA cache_size", [], |r| r.get(0)).unwrap();
+        assert_eq!(pages, -i64::from(PAGE_CACHE_KIB));
+    }
 }

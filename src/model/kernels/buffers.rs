@@ -2,7 +2,7 @@
 //! maps here, and the server's decoded frames (`engine::model::FRAME_PIXELS`).
 //!
 //! Why: a fresh map every conv is a fresh mapping (glibc serves blocks this large with `mmap`,
-//! and the server pins its threshold at 1 MiB, `server::alloc`), and the kernel must fault in
+//! and the server fixes its threshold at 256 KiB, `server::alloc`), and the kernel must fault in
 //! and zero every page of it before our kernel writes it again. On the paper crop variant
 //! (six 226×226×64 maps, 78 MB each) that was a fifth of the bf16 extractor's time in page
 //! faults, and with huge pages a third in the kernel's page clearing (`perf`, docs/PERFORMANCE.md
