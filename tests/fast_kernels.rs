@@ -652,6 +652,49 @@ fn bf16_extractor_stays_close_to_f32_and_switches_back() {
     }
 }
 
+/// The engine hands the fast trunk the input's bytes (`preprocess_pixels`), which it converts
+/// while laying out its first map: the same features bit for bit as from `preprocess`'s f32
+/// tensor, on every backend and precision, in eval and train mode.
+#[test]
+fn pixel_input_gives_the_f32_inputs_features_bit_for_bit() {
+    let bits = |t: &Tensor| -> Vec<u32> { t.flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().map(f32::to_bits).collect() };
+    let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
+    for variant in [Variant::Crop, Variant::Frame] {
+        let mut cfg = ModelConfig::tiny(variant, vocab.clone());
+        cfg.extractor.base_width = 16;
+        if variant == Variant::Crop {
+            cfg.extractor.crop_size = 48;
+        }
+        let (mut model, varmap) = init_model(cfg, 11, None, &cpu()).unwrap();
+        perturb_batchnorm(&varmap);
+        let img = frame(160, 128);
+        let boxes = [[0i64, 0, 159, 127], [10, 12, 60, 90], [70, 20, 150, 110]];
+        let floats = model.extractor.preprocess(&img, &boxes, &cpu()).unwrap();
+        let pixels = model.extractor.preprocess_pixels(&img, &boxes, &cpu()).unwrap();
+        assert_eq!(pixels.dtype(), candle_core::DType::U8);
+        assert_eq!(pixels.dims(), floats.dims());
+        let same = |model: &surgscene::model::mtl::MtlModel, train: bool, what: &str| {
+            let want = model.extractor.features(&floats, &boxes, (160, 128), train).unwrap();
+            let got = model.extractor.features(&pixels, &boxes, (160, 128), train).unwrap();
+            assert_eq!(bits(&got), bits(&want), "{variant:?} {what}");
+        };
+        same(&model, true, "train mode (candle, batch statistics)");
+        model.extractor.fold_batchnorm().unwrap();
+        assert!(model.extractor.reads_pixels());
+        same(&model, false, "fast f32");
+        if amx::available().is_ok() {
+            model.extractor.set_precision(Precision::Bf16).unwrap();
+            same(&model, false, "fast bf16");
+            model.extractor.set_precision(Precision::F32).unwrap();
+        }
+        model.extractor.set_conv_backend(ConvBackend::Direct).unwrap();
+        same(&model, false, "direct f32");
+        model.extractor.set_conv_backend(ConvBackend::Candle).unwrap();
+        assert!(!model.extractor.reads_pixels());
+        same(&model, false, "candle conv2d");
+    }
+}
+
 /// The fast frame path hands RoIAlign the NHWC map's pixel rows (`PaddedNhwc::to_rows`) instead
 /// of an NCHW map it would transpose back: the same operand, so the same features bit for bit.
 #[test]

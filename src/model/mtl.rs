@@ -160,10 +160,19 @@ impl MtlModel {
         self.forward_prepared(image, boxes, None)
     }
 
-    /// The extractor's input for a frame (`Extractor::preprocess`), for `forward_prepared`.
+    /// The extractor's input for a frame, for `forward_prepared`: its bytes where the fast
+    /// trunk reads them as they are (`Extractor::preprocess_pixels`), else the f32 tensor.
     pub fn preprocess(&self, image: &RgbImage, boxes: &[ValidBox]) -> Result<Tensor, ModelError> {
         let bxs: Vec<[i64; 4]> = boxes.iter().map(|b| b.bbox).collect();
-        Ok(self.extractor.preprocess(image, &bxs, &self.device)?)
+        Ok(self.extractor_input(image, &bxs)?)
+    }
+
+    fn extractor_input(&self, image: &RgbImage, boxes: &[[i64; 4]]) -> candle_core::Result<Tensor> {
+        if self.extractor.reads_pixels() {
+            self.extractor.preprocess_pixels(image, boxes, &self.device)
+        } else {
+            self.extractor.preprocess(image, boxes, &self.device)
+        }
     }
 
     /// `forward` with the extractor input built beforehand (`preprocess` of the same frame and
@@ -231,7 +240,7 @@ impl MtlModel {
             Some(t) => t,
             None => {
                 let t = Instant::now();
-                built = self.extractor.preprocess(f.image, &bxs, &self.device)?;
+                built = self.extractor_input(f.image, &bxs)?;
                 timings.insert("preprocess".into(), ms_on(&self.device, t)?);
                 &built
             }

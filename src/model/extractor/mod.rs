@@ -50,18 +50,19 @@ impl ConvBackend {
 
 }
 
-/// An image as a `[1, 3, H, W]` f32 tensor in [0, 1] (RGB, no normalisation: SPEC §9.11).
-pub fn image_tensor(rgb: &[u8], w: usize, h: usize, device: &Device) -> Result<Tensor> {
-    Tensor::from_vec(unit_range(rgb), (h, w, 3), device)?.permute((2, 0, 1))?.unsqueeze(0)
-}
-
-/// Bytes to f32 in [0, 1] in one pass: the values of candle's `to_dtype(F32)` then
-/// `affine(1/255, 0)` (which computes `v · f32(1/255) + 0`), without their two intermediate
-/// tensors (for a 320×256 frame, min of 200 in a throwaway loop: 0.50 → 0.31 ms; p50 0.54 →
+/// Bytes to f32 in [0, 1] (RGB, no normalisation: SPEC §9.11) in one pass: the values of
+/// candle's `to_dtype(F32)` then `affine(1/255, 0)` (which computes `v · f32(1/255) + 0`),
+/// without their two intermediate tensors (for a 320×256 frame, min of 200 in a throwaway loop: 0.50 → 0.31 ms; p50 0.54 →
 /// 0.44 ms, the rest being the allocator).
 fn unit_range(bytes: &[u8]) -> Vec<f32> {
-    let scale = (1.0f64 / 255.0) as f32;
-    bytes.iter().map(|&b| b as f32 * scale + 0.0).collect()
+    bytes.iter().map(|&b| unit_value(b)).collect()
+}
+
+/// One byte of the network input as the value the network reads (`unit_range`'s formula): the
+/// fast trunk applies it as it lays out its first map from a pixel input (`preprocess_pixels`).
+#[inline]
+pub fn unit_value(b: u8) -> f32 {
+    b as f32 * (1.0f64 / 255.0) as f32 + 0.0
 }
 
 impl Extractor {
@@ -170,9 +171,33 @@ impl Extractor {
     }
 
     /// The network input for one frame: the crop batch `[N, 3, S, S]` (crop variant) or the
-    /// resized frame `[1, 3, h, w]` (frame variant). Separate from `features` so the
-    /// preprocessing can be timed and cached on its own.
+    /// resized frame `[1, 3, h, w]` (frame variant), f32 in [0, 1]. Separate from `features` so
+    /// the preprocessing can be timed and cached on its own.
     pub fn preprocess(&self, image: &RgbImage, boxes: &[[i64; 4]], device: &Device) -> Result<Tensor> {
+        let (pixels, shape) = self.input_pixels(image, boxes);
+        // A view of the HWC pixels: the fast trunk reads it in place, row by row
+        // (`PaddedNhwc::from_nchw`); a contiguous NCHW copy cost a strided pass of ≈ 4 ms for
+        // six crops (log entry 51).
+        Tensor::from_vec(unit_range(&pixels), shape, device)?.permute((0, 3, 1, 2))
+    }
+
+    /// `preprocess`'s input as its bytes (a u8 tensor of the same shape), for inference on the
+    /// fast trunk, which converts them (`unit_value`) while laying out its first map: the f32
+    /// tensor — 983 KB at 320×256, 3.6 MB for six crops — is never made (log entry 83).
+    /// `features` reads either form, every backend the same values.
+    pub fn preprocess_pixels(&self, image: &RgbImage, boxes: &[[i64; 4]], device: &Device) -> Result<Tensor> {
+        let (pixels, shape) = self.input_pixels(image, boxes);
+        Tensor::from_vec(pixels, shape, device)?.permute((0, 3, 1, 2))
+    }
+
+    /// Whether eval-mode `features` reads a pixel input as it is (the fast trunk); elsewhere it
+    /// converts it to f32 first, and `preprocess` is the better input.
+    pub fn reads_pixels(&self) -> bool {
+        matches!(self, Extractor::Crop { fast: Some(_), .. } | Extractor::Frame { fast: Some(_), .. })
+    }
+
+    /// The network input's bytes, HWC, and their `[N, H, W, 3]` shape.
+    fn input_pixels(&self, image: &RgbImage, boxes: &[[i64; 4]]) -> (Vec<u8>, (usize, usize, usize, usize)) {
         match self {
             Extractor::Crop { crop_size, .. } => {
                 let s = *crop_size;
@@ -180,23 +205,25 @@ impl Extractor {
                 for b in boxes {
                     all.extend(resize::crop_resize(image, *b, s));
                 }
-                // A view of the HWC pixels, as for a frame: the fast trunk reads it in place, row
-                // by row (`PaddedNhwc::from_nchw`); a contiguous NCHW copy cost a strided pass of
-                // ≈ 4 ms for six crops (log entry 51).
-                Tensor::from_vec(unit_range(&all), (boxes.len(), s, s, 3), device)?.permute((0, 3, 1, 2))
+                (all, (boxes.len(), s, s, 3))
             }
             Extractor::Frame { cfg, .. } => {
                 let (w, h) = image.dimensions();
                 let [fw, fh] = cfg.frame_size;
-                let resized = resize::resize_linear_u8(image.as_raw(), w as usize, h as usize, fw, fh);
-                image_tensor(&resized, fw, fh, device)
+                (resize::resize_linear_u8(image.as_raw(), w as usize, h as usize, fw, fh), (1, fh, fw, 3))
             }
         }
     }
 
     /// Per-box features `[N, F]` from the preprocessed input of one frame. `frame_wh` is the
     /// original frame size (the frame variant maps boxes into the resized input).
+    /// `input` is `preprocess`'s f32 tensor or `preprocess_pixels`' u8 one.
     pub fn features(&self, input: &Tensor, boxes: &[[i64; 4]], frame_wh: (u32, u32), train: bool) -> Result<Tensor> {
+        let fast_reads_it = self.reads_pixels() && !train;
+        if input.dtype() == candle_core::DType::U8 && !fast_reads_it {
+            // The same values as `unit_range` (`unit_range_is_candles_affine_bit_for_bit`).
+            return self.features(&input.to_dtype(candle_core::DType::F32)?.affine(1.0 / 255.0, 0.0)?, boxes, frame_wh, train);
+        }
         match self {
             Extractor::Crop { fast: Some(f), .. } if !train => f.pooled(input, input.device()),
             Extractor::Crop { net, .. } => net.forward_t(input, train),

@@ -6,6 +6,7 @@
 use candle_core::{Device, Result, Tensor};
 
 use super::buffers::{BufferPool, F32_MAPS};
+use crate::model::extractor::unit_value;
 use rayon::prelude::*;
 
 #[derive(Clone, Debug)]
@@ -76,11 +77,16 @@ impl PaddedNhwc {
         (self.batch, self.h, self.w, self.c, self.pad) == (other.batch, other.h, other.w, other.c, other.pad)
     }
 
-    /// From a contiguous-or-not `[B, C, H, W]` f32 tensor (the one layout change at the start).
+    /// From a contiguous-or-not `[B, C, H, W]` tensor (the one layout change at the start): f32
+    /// values, or the model's input as u8 pixels, read as `extractor::unit_value` of each.
     pub fn from_nchw(t: &Tensor, pad: usize) -> Result<Self> {
         let (b, c, h, w) = t.dims4()?;
         let mut out = Self::zeros(b, h, w, c, pad);
-        with_nchw_values(t, |src, st| nchw_into_padded(src, st, (b, c, h, w), pad, &mut out.data, |v| v))?;
+        if let Some(done) = with_nchw_pixels(t, |src, st| nchw_into_padded(src, st, (b, c, h, w), pad, &mut out.data, unit_value)) {
+            done?;
+        } else {
+            with_nchw_values(t, |src, st| nchw_into_padded(src, st, (b, c, h, w), pad, &mut out.data, |v| v))?;
+        }
         Ok(out)
     }
 
@@ -137,6 +143,18 @@ pub(crate) fn with_nchw_values<R>(t: &Tensor, f: impl FnOnce(&[f32], [usize; 4])
     Ok(f(&v, [c * h * w, h * w, w, 1]))
 }
 
+/// The bytes of a u8 `[B, C, H, W]` tensor in the CPU's memory as `f` reads them (a slice and
+/// the strides of the four axes); None for any other tensor.
+pub(crate) fn with_nchw_pixels<R>(t: &Tensor, f: impl FnOnce(&[u8], [usize; 4]) -> R) -> Option<Result<R>> {
+    if t.dtype() != candle_core::DType::U8 {
+        return None;
+    }
+    let (storage, layout) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else { return None };
+    let strides: Result<[usize; 4]> = layout.stride().try_into().map_err(|_| candle_core::Error::Msg("expected a 4-d tensor".into()));
+    Some(strides.and_then(|st| Ok(f(&cpu.as_slice::<u8>()?[layout.start_offset()..], st))))
+}
+
 /// The `[B, C, H, W]` values `src` (axis strides `st`) into the interior of a zero-bordered
 /// padded NHWC buffer `dst` of that geometry, through `convert`: one pass, output rows in
 /// parallel. From the model's input, a view of HWC pixels, each row is one straight run;
@@ -144,7 +162,7 @@ pub(crate) fn with_nchw_values<R>(t: &Tensor, f: impl FnOnce(&[f32], [usize; 4])
 /// `contiguous` + `to_vec1` + a copy into the border: three passes where the view was already
 /// HWC, and for a contiguous NCHW tensor a strided copy of 4.4 ms at 640×512 and 29 ms at
 /// 1280×1024 (log entry 50).
-pub(crate) fn nchw_into_padded<E: Send>(src: &[f32], st: [usize; 4], (b, c, h, w): (usize, usize, usize, usize), pad: usize, dst: &mut [E], convert: impl Fn(f32) -> E + Sync) {
+pub(crate) fn nchw_into_padded<S: Copy + Sync, E: Send>(src: &[S], st: [usize; 4], (b, c, h, w): (usize, usize, usize, usize), pad: usize, dst: &mut [E], convert: impl Fn(S) -> E + Sync) {
     let (hp, wp) = (h + 2 * pad, w + 2 * pad);
     let last = (b.max(1) - 1) * st[0] + (c.max(1) - 1) * st[1] + (h.max(1) - 1) * st[2] + (w.max(1) - 1) * st[3];
     assert!(b * c * h * w == 0 || src.len() > last, "nchw_into_padded: source too short");
