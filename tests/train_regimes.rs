@@ -10,6 +10,20 @@ fn surgscene(args: &[&str], cwd: &Path) {
     assert!(out.status.success(), "surgscene {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
 }
 
+/// Caption widths that cannot work are refused with a message naming the flag (`--heads 0`
+/// had panicked on a division by zero), and no weights folder is written.
+#[test]
+fn init_refuses_impossible_attention_widths() {
+    let d = tempfile::tempdir().unwrap();
+    for (args, says) in [(["--heads", "0"], "--heads 0"), (["--heads", "7"], "not divisible by --heads 7")] {
+        let out = Command::new(env!("CARGO_BIN_EXE_surgscene")).args(["init", "--tiny", "--out", "w"]).args(args).current_dir(d.path()).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains(says) && !err.contains("panicked"), "{args:?}: {err}");
+        assert!(!d.path().join("w").exists(), "{args:?}");
+    }
+}
+
 /// (stage, epoch, train_loss) rows of a run's metrics log.
 fn losses(run: &Path) -> Vec<(String, usize, f64)> {
     std::fs::read_to_string(run.join("metrics.jsonl"))

@@ -103,7 +103,7 @@ pub fn run(o: &PrecisionOptions) -> anyhow::Result<PrecisionReport> {
     let (mut beam32, mut beam16) = (vec![], vec![]);
     let mut seq = 0u32;
     while r.frames < o.frames {
-        let domain = if seq % 2 == 0 { Domain::Source } else { Domain::Target };
+        let domain = if seq.is_multiple_of(2) { Domain::Source } else { Domain::Target };
         let mut cfg = SynthConfig::new(domain, o.seed);
         // The camera size the default model was trained on is irrelevant to the comparison;
         // a smaller canvas keeps rendering cheap.

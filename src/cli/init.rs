@@ -81,7 +81,10 @@ fn apply_overrides(c: &mut ModelConfig, a: &Args) -> anyhow::Result<()> {
     if let Some(n) = &a.name {
         c.name = n.clone();
     }
-    if c.caption.d_model % c.caption.heads != 0 {
+    if c.caption.heads == 0 {
+        anyhow::bail!("--heads 0: the caption head needs at least one attention head");
+    }
+    if !c.caption.d_model.is_multiple_of(c.caption.heads) {
         anyhow::bail!("--d-model {} is not divisible by --heads {}", c.caption.d_model, c.caption.heads);
     }
     Ok(())
