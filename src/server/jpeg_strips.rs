@@ -7,7 +7,8 @@
 //! rows (libjpeg-turbo's `cjpeg -restart k`, OpenCV's `IMWRITE_JPEG_RST_INTERVAL`, `surgscene
 //! bench … --encoding jpeg-restart`), each run of rows between two markers can be decoded on its
 //! own: here each strip is rebuilt as a JPEG of its own (the frame's headers with the strip's
-//! height, then its coded rows) and decoded by the same decoder as a whole frame, `image`'s.
+//! height, then its coded rows) and decoded by the same decoder as a whole frame
+//! ([`decode_rgb_into`]: zune-jpeg, as inside `image`).
 //!
 //! Same pixels: a decoder's vertical chroma upsampling (4:2:0, 4:4:0) reads the chroma rows
 //! above and below. There each strip is decoded with one restart interval more on each side
@@ -19,11 +20,8 @@
 //! intervals that are not whole MCU rows — has no [`Layout`] and is decoded whole, as is a frame
 //! with too few intervals to share ([`Layout::strips_for`] gives 1).
 
-use std::io::Cursor;
 use std::ops::Range;
 use std::sync::Mutex;
-
-use image::ImageDecoder;
 
 use crate::model::kernels::buffers::BufferPool;
 use crate::model::kernels::conv::SendPtr;
@@ -229,17 +227,52 @@ fn strip_jpeg(bytes: &[u8], layout: &Layout, iv: Range<usize>) -> Vec<u8> {
     jpeg
 }
 
-/// Decode one strip JPEG into `out` (its RGB rows, exactly).
-fn decode_one(jpeg: &[u8], limits: &image::Limits, out: &mut [u8]) -> image::ImageResult<()> {
-    let mut decoder = image::codecs::jpeg::JpegDecoder::new(Cursor::new(jpeg))?;
-    decoder.set_limits(limits.clone())?;
-    if decoder.color_type() != image::ColorType::Rgb8 || decoder.total_bytes() != out.len() as u64 {
-        return Err(image::ImageError::Decoding(image::error::DecodingError::new(
-            image::ImageFormat::Jpeg.into(),
-            "a strip decoded to another layout than the frame's",
-        )));
+/// Decode a colour JPEG (a frame, or one strip of one) of `size` as 8-bit RGB into `out`, its
+/// `width·height·3` bytes: zune-jpeg with the options `image`'s JPEG decoder gives
+/// it, so the same pixels, read from `jpeg` in place. `image`'s decoder first copies the whole
+/// JPEG into a vector of its own, grown by doubling: ≈ 130 page faults per 270 KB frame since
+/// the server maps buffers of 256 KiB and more (docs/PERFORMANCE.md, log entry 84). Grey and
+/// RGBA JPEGs are refused here (`Err`): callers decode those through `image`.
+pub(crate) fn decode_rgb_into(jpeg: &[u8], size: (u32, u32), limits: &image::Limits, out: &mut [u8]) -> Result<(), String> {
+    use zune_core::colorspace::ColorSpace;
+    let mut decoder = headers_read(jpeg, limits)?;
+    let colour = decoder.input_colorspace().ok_or("no colour space in the JPEG's headers")?;
+    if matches!(colour, ColorSpace::Luma | ColorSpace::LumaA | ColorSpace::RGBA) {
+        return Err(format!("a {colour:?} JPEG, not colour: decoded through `image`"));
     }
-    decoder.read_image(out)
+    let (w, h) = decoder.dimensions().ok_or("no size in the JPEG's headers")?;
+    if (w, h) != (size.0 as usize, size.1 as usize) || w * h * 3 != out.len() {
+        return Err(format!("a {w}x{h} JPEG where {}x{} ({} bytes of RGB) was expected", size.0, size.1, out.len()));
+    }
+    decoder.set_options(decoder.options().jpeg_set_out_colorspace(ColorSpace::RGB));
+    decoder.decode_into(out).map_err(|e| e.to_string())
+}
+
+/// A JPEG's width and height from its headers, read in place (`image`'s reader copies the
+/// whole file for them): the same headers accepted and refused as `image` does, which reads
+/// them with the same decoder and options.
+pub(crate) fn dimensions(jpeg: &[u8]) -> Result<(u32, u32), String> {
+    let (w, h) = headers_read(jpeg, &image::Limits::no_limits())?.dimensions().ok_or("no size in the JPEG's headers")?;
+    Ok((w as u32, h as u32))
+}
+
+/// zune-jpeg, as `image` sets it up, on `jpeg` with its headers read.
+fn headers_read<'a>(jpeg: &'a [u8], limits: &image::Limits) -> Result<zune_jpeg::JpegDecoder<zune_core::bytestream::ZCursor<&'a [u8]>>, String> {
+    let max = |m: Option<u32>| m.map_or(usize::MAX, |v| v as usize);
+    let options = zune_core::options::DecoderOptions::default()
+        .set_strict_mode(false)
+        .set_max_width(max(limits.max_image_width))
+        .set_max_height(max(limits.max_image_height));
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(zune_core::bytestream::ZCursor::new(jpeg), options);
+    decoder.decode_headers().map_err(|e| e.to_string())?;
+    Ok(decoder)
+}
+
+/// Decode one strip JPEG into `out` (its RGB rows, exactly).
+fn decode_one(jpeg: &[u8], size: (u32, u32), limits: &image::Limits, out: &mut [u8]) -> image::ImageResult<()> {
+    decode_rgb_into(jpeg, size, limits, out).map_err(|e| {
+        image::ImageError::Decoding(image::error::DecodingError::new(image::ImageFormat::Jpeg.into(), format!("a strip: {e}")))
+    })
 }
 
 /// Decode `bytes` (of layout `layout`) as 8-bit RGB into `out` (`width·height·3` bytes) in
@@ -293,11 +326,11 @@ impl StripTask<'_> {
         let with = own.start.saturating_sub(context)..(own.end + context).min(n_iv);
         let jpeg = strip_jpeg(self.bytes, layout, with.clone());
         if with == own {
-            return decode_one(&jpeg, self.limits, dst);
+            return decode_one(&jpeg, (layout.width, rows.len() as u32), self.limits, dst);
         }
         let decoded = layout.rows(&with);
         let mut scratch = STRIP_PIXELS.take_filled(decoded.len() * self.row_bytes, 0);
-        let result = decode_one(&jpeg, self.limits, &mut scratch);
+        let result = decode_one(&jpeg, (layout.width, decoded.len() as u32), self.limits, &mut scratch);
         if result.is_ok() {
             let skip = (rows.start - decoded.start) * self.row_bytes;
             dst.copy_from_slice(&scratch[skip..skip + dst.len()]);
@@ -310,7 +343,9 @@ impl StripTask<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use image::ImageDecoder;
     use jpeg_encoder::{ColorType, Encoder, SamplingFactor};
+    use std::io::Cursor;
 
     /// A frame with detail in every channel (edges, gradients, noise), so chroma upsampling
     /// and every DCT coefficient matter.
@@ -377,6 +412,35 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The in-place decode gives `image`'s pixels for every sampling and for sizes that are not
+    /// whole MCUs, with and without restart markers; a JPEG of another size and a grey one are
+    /// refused (their callers fall back to `image`). `dimensions` reads the size, or refuses a
+    /// cut header.
+    #[test]
+    fn the_in_place_decode_gives_images_pixels() {
+        let samplings = [SamplingFactor::R_4_4_4, SamplingFactor::R_4_2_2, SamplingFactor::R_4_2_0, SamplingFactor::R_4_4_0];
+        for (w, h) in [(640u32, 512u32), (333, 250)] {
+            let img = frame(w, h);
+            for sampling in samplings {
+                for restart in [0, 40] {
+                    let jpeg = encode(&img, sampling, restart);
+                    assert_eq!(dimensions(&jpeg), Ok((w, h)));
+                    assert!(dimensions(&jpeg[..100]).is_err(), "a cut header");
+                    let mut v = vec![7; (w * h * 3) as usize];
+                    decode_rgb_into(&jpeg, (w, h), &image::Limits::default(), &mut v).unwrap();
+                    assert!(v == whole(&jpeg), "{w}x{h} {sampling:?}, restart {restart}");
+                    let swapped = decode_rgb_into(&jpeg, (h, w), &image::Limits::default(), &mut v).unwrap_err();
+                    assert!(swapped.contains(&format!("a {w}x{h} JPEG where {h}x{w}")), "{swapped}");
+                }
+            }
+        }
+        let grey = image::GrayImage::from_fn(64, 48, |x, y| image::Luma([(x * 4 + y) as u8]));
+        let mut jpeg = Vec::new();
+        grey.write_to(&mut Cursor::new(&mut jpeg), image::ImageFormat::Jpeg).unwrap();
+        let e = decode_rgb_into(&jpeg, (64, 48), &image::Limits::default(), &mut vec![0; 64 * 48 * 3]).unwrap_err();
+        assert!(e.contains("Luma"), "{e}");
     }
 
     /// A strip decoded without its context rows gives other chroma at its edge: the reason for

@@ -92,9 +92,12 @@ pub fn check_image<'a>(bytes: &'a [u8], limits: &Limits) -> Result<CheckedImage<
             .field("image"))
         }
     };
-    let (width, height) = reader.into_dimensions().map_err(|e| {
-        ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("unreadable {format:?} header: {e}")).field("image")
-    })?;
+    let unreadable = |e: String| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("unreadable {format:?} header: {e}")).field("image");
+    let (width, height) = match format {
+        // In place: `image`'s reader would copy the whole JPEG to read its size.
+        image::ImageFormat::Jpeg => super::jpeg_strips::dimensions(bytes).map_err(unreadable)?,
+        _ => reader.into_dimensions().map_err(|e| unreadable(e.to_string()))?,
+    };
     if width == 0 || height == 0 {
         return Err(
             ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("the image is {width}x{height}")).field("image")
@@ -174,25 +177,31 @@ pub fn decode(img: &CheckedImage<'_>, limits: &Limits) -> Result<image::RgbImage
     let undecodable = |e: image::ImageError| {
         ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_image", format!("cannot decode the {:?} image: {e}", img.format)).field("image")
     };
-    let mut reader = image::ImageReader::with_format(Cursor::new(img.bytes), img.format);
     let mut dec_limits = image::Limits::default();
     dec_limits.max_image_width = Some(limits.max_image_width);
     dec_limits.max_image_height = Some(limits.max_image_height);
     dec_limits.max_alloc = Some(limits.max_image_pixels.saturating_mul(8));
+    if img.format == image::ImageFormat::Jpeg {
+        // A colour JPEG, the camera's frame: decoded from the received bytes in place, in strips
+        // where it has restart markers (`jpeg_strips`, the same pixels either way). Should that
+        // fail, `image` below decodes it or says why.
+        let mut pixels = FRAME_PIXELS.take_filled(len, 0);
+        if let Some(layout) = super::jpeg_strips::layout(img.bytes) {
+            let strips = layout.strips_for(rayon::current_num_threads());
+            if strips > 1 && super::jpeg_strips::decode(img.bytes, &layout, strips, &dec_limits, &mut pixels).is_ok() {
+                return Ok(rgb(pixels));
+            }
+        }
+        if super::jpeg_strips::decode_rgb_into(img.bytes, (img.width, img.height), &dec_limits, &mut pixels).is_ok() {
+            return Ok(rgb(pixels));
+        }
+        FRAME_PIXELS.give(pixels);
+    }
+    let mut reader = image::ImageReader::with_format(Cursor::new(img.bytes), img.format);
     reader.limits(dec_limits.clone());
     let decoder = reader.into_decoder().map_err(undecodable)?;
     if decoder.color_type() == image::ColorType::Rgb8 && decoder.dimensions() == (img.width, img.height) {
         let mut pixels = FRAME_PIXELS.take_filled(len, 0);
-        // A JPEG with restart markers every few MCU rows: in strips on every thread, the same
-        // pixels (`jpeg_strips`). Should a strip fail, the whole decode says why.
-        if img.format == image::ImageFormat::Jpeg {
-            if let Some(layout) = super::jpeg_strips::layout(img.bytes) {
-                let strips = layout.strips_for(rayon::current_num_threads());
-                if strips > 1 && super::jpeg_strips::decode(img.bytes, &layout, strips, &dec_limits, &mut pixels).is_ok() {
-                    return Ok(rgb(pixels));
-                }
-            }
-        }
         decoder.read_image(&mut pixels).map_err(undecodable)?;
         return Ok(rgb(pixels));
     }
