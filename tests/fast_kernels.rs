@@ -623,19 +623,24 @@ fn bf16_needs_sixteen_channel_outputs_and_a_matching_map() {
 
 /// The real error of bf16: a whole (random-weight) extractor in bf16 against f32. Stated
 /// bound: 3e-2 of the largest feature; and it must differ at all (bf16 really ran).
+/// A tiny model of `variant` at base width 16 (crops of 48²): widths the bf16 convs take.
+fn tiny_base16(variant: Variant, seed: u64) -> (surgscene::model::mtl::MtlModel, VarMap) {
+    let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
+    let mut cfg = ModelConfig::tiny(variant, vocab);
+    cfg.extractor.base_width = 16;
+    if variant == Variant::Crop {
+        cfg.extractor.crop_size = 48;
+    }
+    init_model(cfg, seed, None, &cpu()).unwrap()
+}
+
 #[test]
 fn bf16_extractor_stays_close_to_f32_and_switches_back() {
     if !amx_or_refusal() {
         return;
     }
-    let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
     for variant in [Variant::Crop, Variant::Frame] {
-        let mut cfg = ModelConfig::tiny(variant, vocab.clone());
-        cfg.extractor.base_width = 16;
-        if variant == Variant::Crop {
-            cfg.extractor.crop_size = 48;
-        }
-        let (mut model, _) = init_model(cfg, 9, None, &cpu()).unwrap();
+        let (mut model, _) = tiny_base16(variant, 9);
         model.extractor.fold_batchnorm().unwrap();
         let img = frame(160, 128);
         let boxes = [[0i64, 0, 159, 127], [10, 12, 60, 90], [70, 20, 150, 110]];
@@ -658,14 +663,8 @@ fn bf16_extractor_stays_close_to_f32_and_switches_back() {
 #[test]
 fn pixel_input_gives_the_f32_inputs_features_bit_for_bit() {
     let bits = |t: &Tensor| -> Vec<u32> { t.flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().map(f32::to_bits).collect() };
-    let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
     for variant in [Variant::Crop, Variant::Frame] {
-        let mut cfg = ModelConfig::tiny(variant, vocab.clone());
-        cfg.extractor.base_width = 16;
-        if variant == Variant::Crop {
-            cfg.extractor.crop_size = 48;
-        }
-        let (mut model, varmap) = init_model(cfg, 11, None, &cpu()).unwrap();
+        let (mut model, varmap) = tiny_base16(variant, 11);
         perturb_batchnorm(&varmap);
         let img = frame(160, 128);
         let boxes = [[0i64, 0, 159, 127], [10, 12, 60, 90], [70, 20, 150, 110]];
