@@ -10,9 +10,10 @@
 //! fragmented the thread arenas: `serve` alone grew 2–4 MB between 1,000 and 10,000 frames, in
 //! ≈ 1 MB steps, before levelling off. At 256 KiB it stays within ±0.5 MB over the same frames
 //! (entry 82). The cost is the page faults of fresh mappings, off the model's thread: at first
-//! overhead p50 +0.3 to +1.3 ms per 1280×1024 frame (median +0.5). Without the f32 input
-//! (entry 83) about 200 faults a frame remain, and end to end is 0.2–0.4 ms faster than with
-//! the 1 MiB threshold and the f32 input.
+//! overhead p50 +0.3 to +1.3 ms per 1280×1024 frame (median +0.5). Since the model takes its
+//! input as bytes (entry 83) and JPEGs are decoded in place (entry 84), only the default
+//! model's trunk maps between 256 KiB and 1 MiB still fault (0–125 pages a frame), and end to
+//! end is 0.2–0.4 ms faster than with the 1 MiB threshold and the f32 input.
 
 /// Buffers at least this large are mmap'd (and unmapped when freed).
 pub const MMAP_THRESHOLD_BYTES: usize = 256 << 10;

@@ -27,8 +27,8 @@ const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// The server's connection keeps at most this many KiB of database pages cached (SQLite's
 /// default is 2 MB). It appends frames and reads a session's rows once for a report, so a page
-/// is rarely wanted twice; a full cache held ≈ 2 MB more of the server's memory after
-/// ≈ 5,000 frames than at 1,000 (docs/PERFORMANCE.md, log entry 82). The OS caches the file.
+/// is rarely wanted twice. With the default, `serve` still grew 1.5 MiB from 1,000 to 10,000
+/// frames; capped, −0.5 to +0.5 (docs/PERFORMANCE.md, log entry 82). The OS caches the file.
 const PAGE_CACHE_KIB: u32 = 256;
 
 /// A session's row: identity, times and counters.

@@ -52,8 +52,8 @@ impl ConvBackend {
 
 /// Bytes to f32 in [0, 1] (RGB, no normalisation: SPEC §9.11) in one pass: the values of
 /// candle's `to_dtype(F32)` then `affine(1/255, 0)` (which computes `v · f32(1/255) + 0`),
-/// without their two intermediate tensors (for a 320×256 frame, min of 200 in a throwaway loop: 0.50 → 0.31 ms; p50 0.54 →
-/// 0.44 ms, the rest being the allocator).
+/// without their two intermediate tensors (for a 320×256 frame, min of 200 in a throwaway
+/// loop: 0.50 → 0.31 ms; p50 0.54 → 0.44 ms, the rest being the allocator).
 fn unit_range(bytes: &[u8]) -> Vec<f32> {
     bytes.iter().map(|&b| unit_value(b)).collect()
 }

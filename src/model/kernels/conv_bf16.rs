@@ -36,8 +36,7 @@ use super::buffers::BF16_MAPS;
 use super::conv::{ConvWeights, SendPtr};
 use super::epilogue::{Epilogue, ResidualRun};
 use super::segments::{channel_split, Segment, SegmentPlan};
-use super::nhwc::{fill_border, nchw_into_padded, with_nchw_pixels, with_nchw_values, PaddedNhwc, Unfilled};
-use crate::model::extractor::unit_value;
+use super::nhwc::{fill_border, input_into_padded, PaddedNhwc, Unfilled};
 use super::simd::simd_fn;
 
 /// Weight tiles up to this size (half of a Sapphire Rapids core's L2) run pixels outer: each
@@ -126,12 +125,7 @@ impl Bf16Map {
     pub fn from_nchw(t: &candle_core::Tensor, pad: usize) -> Result<Self> {
         let (b, c, h, w) = t.dims4()?;
         let mut map = Self::zeros(b, h, w, c, pad);
-        let dims = (b, c, h, w);
-        if let Some(done) = with_nchw_pixels(t, |src, st| nchw_into_padded(src, st, dims, pad, map.data.as_mut_slice(), |p| f32_to_bf16(unit_value(p)))) {
-            done?;
-        } else {
-            with_nchw_values(t, |src, st| nchw_into_padded(src, st, dims, pad, map.data.as_mut_slice(), f32_to_bf16))?;
-        }
+        input_into_padded(t, pad, map.data.as_mut_slice(), f32_to_bf16)?;
         Ok(map)
     }
 

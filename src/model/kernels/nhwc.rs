@@ -82,11 +82,7 @@ impl PaddedNhwc {
     pub fn from_nchw(t: &Tensor, pad: usize) -> Result<Self> {
         let (b, c, h, w) = t.dims4()?;
         let mut out = Self::zeros(b, h, w, c, pad);
-        if let Some(done) = with_nchw_pixels(t, |src, st| nchw_into_padded(src, st, (b, c, h, w), pad, &mut out.data, unit_value)) {
-            done?;
-        } else {
-            with_nchw_values(t, |src, st| nchw_into_padded(src, st, (b, c, h, w), pad, &mut out.data, |v| v))?;
-        }
+        input_into_padded(t, pad, &mut out.data, |v| v)?;
         Ok(out)
     }
 
@@ -143,9 +139,20 @@ pub(crate) fn with_nchw_values<R>(t: &Tensor, f: impl FnOnce(&[f32], [usize; 4])
     Ok(f(&v, [c * h * w, h * w, w, 1]))
 }
 
+/// A `[B, C, H, W]` input — f32 values, or the model's input as u8 pixels, each read as
+/// `extractor::unit_value` — into the interior of the zero-bordered padded NHWC `dst` of its
+/// geometry, through `convert`.
+pub(crate) fn input_into_padded<E: Send>(t: &Tensor, pad: usize, dst: &mut [E], convert: impl Fn(f32) -> E + Sync) -> Result<()> {
+    let dims = t.dims4()?;
+    if let Some(done) = with_nchw_pixels(t, |src, st| nchw_into_padded(src, st, dims, pad, dst, |p| convert(unit_value(p)))) {
+        return done;
+    }
+    with_nchw_values(t, |src, st| nchw_into_padded(src, st, dims, pad, dst, &convert))
+}
+
 /// The bytes of a u8 `[B, C, H, W]` tensor in the CPU's memory as `f` reads them (a slice and
 /// the strides of the four axes); None for any other tensor.
-pub(crate) fn with_nchw_pixels<R>(t: &Tensor, f: impl FnOnce(&[u8], [usize; 4]) -> R) -> Option<Result<R>> {
+fn with_nchw_pixels<R>(t: &Tensor, f: impl FnOnce(&[u8], [usize; 4]) -> R) -> Option<Result<R>> {
     if t.dtype() != candle_core::DType::U8 {
         return None;
     }
