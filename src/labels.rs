@@ -90,6 +90,15 @@ pub fn interaction_verb(interaction: usize) -> &'static str {
     }
 }
 
+/// The 41-token caption vocabulary of SPEC §4.1 (CIDA's `vocab_m2_transformer.pkl`, index
+/// order): the default for models made from scratch. Trained models carry their own.
+pub const PAPER_VOCAB: [&str; 41] = [
+    "<unk>", "<pad>", "<bos>", "<eos>", "is", "tissue", "forceps", "monopolar", "curved", "scissors", "bipolar",
+    "manipulating", "and", "are", "prograsp", "cutting", "idle", "retracting", "suction", "blood", "suctioning",
+    "cautery", "spatulated", "grasping", "dissector", "maryland", "cauterizing", "probe", "ultrasound", "sensing",
+    "vessels", "looping", "clipping", "stapler", "driver", "large", "needle", "applier", "clip", "stapling", "suturing",
+];
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -106,12 +115,3 @@ mod tests {
         assert_eq!(interaction_class("Ultrasound Sensing"), Some(12));
     }
 }
-
-/// The 41-token caption vocabulary of SPEC §4.1 (CIDA's `vocab_m2_transformer.pkl`, index
-/// order): the default for models made from scratch. Trained models carry their own.
-pub const PAPER_VOCAB: [&str; 41] = [
-    "<unk>", "<pad>", "<bos>", "<eos>", "is", "tissue", "forceps", "monopolar", "curved", "scissors", "bipolar",
-    "manipulating", "and", "are", "prograsp", "cutting", "idle", "retracting", "suction", "blood", "suctioning",
-    "cautery", "spatulated", "grasping", "dissector", "maryland", "cauterizing", "probe", "ultrasound", "sensing",
-    "vessels", "looping", "clipping", "stapler", "driver", "large", "needle", "applier", "clip", "stapling", "suturing",
-];

@@ -308,7 +308,7 @@ fn a_split_decoder_gives_the_same_bits_on_one_and_two_threads() {
     cfg.caption.encoder_layers = 1;
     cfg.caption.decoder_layers = 1;
     cfg.caption.max_steps = 8;
-    assert!(512 * 512 >= surgscene::model::caption::fast::small_gemm::PARALLEL_MIN_WEIGHTS, "the products must be large enough to split");
+    const { assert!(512 * 512 >= surgscene::model::caption::fast::small_gemm::PARALLEL_MIN_WEIGHTS, "the products must be large enough to split") };
     let (_mtl, varmap) = surgscene::model::init::init_model(cfg.clone(), 9, None, &Device::Cpu).unwrap();
     let tensors: HashMap<String, Tensor> = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);

@@ -367,7 +367,7 @@ fn extractor(a: ExtractorArgs) -> anyhow::Result<()> {
     }
     let p0 = parse_classes(&a.period0)?;
     let p1 = parse_classes(&a.period1)?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(c.seed ^ 0x6d65_6d);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(c.seed ^ 0x6d_65_6d);
     let mut opt = None;
     if a.joint {
         let all: HashSet<usize> = p0.union(&p1).copied().collect();

@@ -44,10 +44,14 @@ impl DemoConfig {
     }
 }
 
+/// One rendered demo frame: its JPEG bytes and its ground-truth boxes, shared by the cache and
+/// the sender.
+type EncodedFrame = Arc<(Vec<u8>, Vec<BoxInput>)>;
+
 /// Frames of the demo sequence, rendered on first use and kept as JPEG.
 struct DemoFrames {
     renderer: SequenceRenderer,
-    cache: Mutex<Vec<Option<Arc<(Vec<u8>, Vec<BoxInput>)>>>>,
+    cache: Mutex<Vec<Option<EncodedFrame>>>,
 }
 
 impl DemoFrames {
@@ -57,7 +61,7 @@ impl DemoFrames {
         DemoFrames { renderer: SequenceRenderer::new(&synth, 1, n), cache: Mutex::new(vec![None; n]) }
     }
 
-    fn get(&self, t: usize) -> Result<Arc<(Vec<u8>, Vec<BoxInput>)>, ClientError> {
+    fn get(&self, t: usize) -> Result<EncodedFrame, ClientError> {
         let i = t % self.renderer.frames();
         if let Some(f) = &self.cache.lock().unwrap_or_else(|p| p.into_inner())[i] {
             return Ok(f.clone());

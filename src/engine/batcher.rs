@@ -69,6 +69,9 @@ impl JobQueue {
     }
 
     /// Queue `job` for preparation. Ok(Some(old)) when it replaced `old` of the same stream.
+    // The Ok variant carries a whole `Job` too, so boxing the rejected one would not shrink
+    // the Result; it would only add an allocation on the reject path.
+    #[allow(clippy::result_large_err)]
     pub(crate) fn push(&self, job: Job) -> Result<Option<Job>, (SubmitError, Job)> {
         let mut st = self.lock();
         if st.closed {

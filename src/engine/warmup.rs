@@ -86,9 +86,12 @@ mod tests {
     use crate::protocol::{ModelInfo, Report};
     use std::sync::Mutex;
 
+    /// What `Recorder` saw of one frame: width, height, box labels, whether it was prepared.
+    type Seen = (u32, u32, Vec<String>, bool);
+
     /// Records what it is given; refuses the frame numbered `refuse` (0-based), if any.
     struct Recorder {
-        seen: Mutex<Vec<(u32, u32, Vec<String>, bool)>>,
+        seen: Mutex<Vec<Seen>>,
         refuse: Option<usize>,
     }
 

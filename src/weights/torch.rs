@@ -95,7 +95,7 @@ fn read_legacy(path: &Path, file: std::fs::File) -> Result<Checkpoint, TorchErro
     };
     let mut refs = vec![];
     let mut storages = HashMap::new();
-    collect_tensors(path, &root, String::new(), &mut refs, &mut storages)?;
+    collect_tensors(&root, String::new(), &mut refs, &mut storages)?;
     // Storages follow in key order: u64 element count, then raw little-endian data.
     let mut data: HashMap<String, Vec<u8>> = HashMap::new();
     for key in keys {
@@ -127,7 +127,7 @@ fn read_zip(path: &Path, file: std::fs::File) -> Result<Checkpoint, TorchError> 
     };
     let mut refs = vec![];
     let mut storages = HashMap::new();
-    collect_tensors(path, &root, String::new(), &mut refs, &mut storages)?;
+    collect_tensors(&root, String::new(), &mut refs, &mut storages)?;
     let mut data = HashMap::new();
     for key in storages.keys() {
         let mut f = zip
@@ -207,7 +207,6 @@ fn tensor_ref(obj: &Object, name: &str) -> Option<(TensorRef, StorageRef)> {
 }
 
 fn collect_tensors(
-    path: &Path,
     obj: &Object,
     prefix: String,
     refs: &mut Vec<TensorRef>,
@@ -228,11 +227,11 @@ fn collect_tensors(
                     _ => continue,
                 };
                 let name = if prefix.is_empty() { key } else { format!("{prefix}.{key}") };
-                collect_tensors(path, v, name, refs, storages)?;
+                collect_tensors(v, name, refs, storages)?;
             }
         }
         // An OrderedDict built with BUILD on a REDUCE keeps its items in `args`.
-        Object::Build { args, .. } => collect_tensors(path, args, prefix, refs, storages)?,
+        Object::Build { args, .. } => collect_tensors(args, prefix, refs, storages)?,
         _ => {}
     }
     Ok(())

@@ -30,7 +30,7 @@ pub struct ScaledDotProductAttention {
 impl ScaledDotProductAttention {
     /// `vb` at `…attention`.
     pub fn new(vb: &VarBuilder, d_model: usize, heads: usize) -> Result<Self> {
-        if heads == 0 || d_model % heads != 0 {
+        if heads == 0 || !d_model.is_multiple_of(heads) {
             candle_core::bail!("caption attention: d_model {d_model} is not divisible by heads {heads}");
         }
         let d_k = d_model / heads;

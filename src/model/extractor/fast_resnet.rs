@@ -66,7 +66,7 @@ impl FastUnit {
     fn set_precision(&mut self, p: Precision) -> Result<()> {
         match p {
             Precision::F32 => self.conv.disable_bf16(),
-            Precision::Bf16 if self.conv.cout % 16 == 0 => self.conv.enable_bf16()?,
+            Precision::Bf16 if self.conv.cout.is_multiple_of(16) => self.conv.enable_bf16()?,
             Precision::Bf16 => {}
         }
         Ok(())

@@ -123,22 +123,41 @@ mod ops {
 
     use super::TileConfig;
 
+    /// Load `cfg` as this thread's tile configuration (zeroes every tile register).
+    ///
+    /// # Safety
+    /// `available()` must have returned `Ok` (else `LDTILECFG` faults), and no tile values of
+    /// this thread may still be needed: loading a configuration discards them.
     #[inline(always)]
     pub unsafe fn load_config(cfg: &TileConfig) {
         asm!("ldtilecfg [{}]", in(reg) cfg as *const TileConfig, options(nostack, readonly, preserves_flags));
     }
 
+    /// Return the tile state to its initial (unconfigured) state.
+    ///
+    /// # Safety
+    /// `available()` must have returned `Ok`; no tile instruction may run afterwards until
+    /// `load_config` is called again.
     #[inline(always)]
     pub unsafe fn release() {
         asm!("tilerelease", options(nostack, nomem, preserves_flags));
     }
 
+    /// Zero the accumulators `tmm0..3`.
+    ///
+    /// # Safety
+    /// `available()` must have returned `Ok`, and this thread must have loaded (`load_config`)
+    /// a configuration that sets `tmm0..3`.
     #[inline(always)]
     pub unsafe fn zero_accumulators() {
         asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem, preserves_flags));
     }
 
     /// The four accumulators to `dst`, one after another, rows of 64 bytes (16 f32).
+    ///
+    /// # Safety
+    /// As for [`zero_accumulators`], with `tmm0..3` configured as rows of 64 bytes; `dst` must
+    /// be valid for writes of 4 × 256 f32 (tile `t`'s rows at `dst + 256·t`).
     #[inline(always)]
     pub unsafe fn store_accumulators(dst: *mut f32) {
         asm!(
@@ -157,6 +176,10 @@ mod ops {
 
     /// Accumulator tile `t` (0–3) straight to `dst`, its rows `stride` bytes apart: where a
     /// conv's output needs no epilogue (an f32 map with no bias, residual or ReLU).
+    ///
+    /// # Safety
+    /// As for [`zero_accumulators`] (any `t` above 3 stores `tmm3`); `dst` must be valid for
+    /// writes of tile `t`'s configured rows of bytes, row `r` at `r·stride` bytes past `dst`.
     #[inline(always)]
     pub unsafe fn store_accumulator(t: usize, dst: *mut f32, stride: usize) {
         match t {
@@ -176,6 +199,14 @@ mod ops {
     /// on). Kept out of L1, the weights stop evicting them: most 3×3 convs of the crop trunk
     /// 7–17 % faster alone, the frame trunk's extractor 5–8 %, bit-identical (docs/PERFORMANCE.md,
     /// log entry 69).
+    ///
+    /// # Safety
+    /// `available()` must have returned `Ok`, and the loaded configuration must set every tile
+    /// used (`tmm4`, `tmm6`, `tmm0`; `tmm5`, `tmm2` with `two_m`; `tmm7`, `tmm1` with `two_n`;
+    /// `tmm3` with both) to shapes `TDPBF16PS` accepts (A rows = accumulator rows, A bytes per
+    /// row = 4 × B rows, B bytes per row = accumulator bytes per row). `a0` (and `a1` with
+    /// `two_m`) must be valid for reads of its A tile's rows `a_stride` bytes apart, `b0` (and
+    /// `b1` with `two_n`) for reads of its B tile's rows 64 bytes apart.
     #[inline(always)]
     pub unsafe fn step(a0: *const u16, a1: *const u16, a_stride: usize, b0: *const u16, b1: *const u16, two_m: bool, two_n: bool) {
         match (two_m, two_n) {

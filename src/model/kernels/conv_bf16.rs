@@ -239,7 +239,7 @@ impl ConvWeights {
         if let Err(why) = amx::available() {
             bail!("bf16 convolution needs AMX: {why}");
         }
-        if self.cout % N_TILE != 0 {
+        if !self.cout.is_multiple_of(N_TILE) {
             bail!("bf16 convolution: {} output channels is not a multiple of {N_TILE}", self.cout);
         }
         let (k, cin, cout) = (self.k, self.cin, self.cout);
@@ -507,15 +507,15 @@ pub(super) fn strip_tasks(batch: usize, rows: usize, min_rows: usize) -> Vec<(us
     strip_tasks_for(batch, rows, min_rows, rayon::current_num_threads().max(1))
 }
 
-/// [`strip_tasks`] for a pool of `threads`.
+/// [`strip_tasks`] for a pool of `threads` (at least 1: `strip_tasks` passes `.max(1)`).
 fn strip_tasks_for(batch: usize, rows: usize, min_rows: usize, threads: usize) -> Vec<(usize, usize, usize)> {
     let mut strips = (4 * threads).div_ceil(batch).min(rows.div_ceil(min_rows)).max(1);
     // Whole rounds of tasks where the count allows: one crop's 112 rows in 7 strips gave one of
     // two threads 4 of them, and each layer-2 unit took 14 % longer than its work (log entry 64).
     let total = batch * strips;
-    if total > threads && total % threads != 0 {
+    if total > threads && !total.is_multiple_of(threads) {
         let fewer = total / threads * threads / batch;
-        if fewer >= 1 && batch * fewer % threads == 0 {
+        if fewer >= 1 && (batch * fewer).is_multiple_of(threads) {
             strips = fewer;
         }
     }
@@ -586,7 +586,7 @@ mod strip_tests {
             }
             assert!(next.iter().all(|&n| n == rows), "{case}");
             assert!(tasks.len() <= batch * rows.div_ceil(min_rows), "{case}: more strips than ⌈rows / min_rows⌉ per image");
-            assert_eq!(tasks.len() % threads == 0, rounds, "{case}");
+            assert_eq!(tasks.len().is_multiple_of(threads), rounds, "{case}");
         }
     }
 }

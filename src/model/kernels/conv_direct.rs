@@ -91,7 +91,7 @@ impl ConvWeights {
     /// The panels for this conv, where the direct kernel can run it (AVX-512, output channels
     /// a multiple of 16); `None` leaves the conv on the GEMM path.
     pub(super) fn pack_direct(&self) -> Option<F32Panels> {
-        (available() && self.cout % N_TILE == 0).then(|| F32Panels::pack(&self.w, self.k * self.k * self.cin, self.cout))
+        (available() && self.cout.is_multiple_of(N_TILE)).then(|| F32Panels::pack(&self.w, self.k * self.k * self.cin, self.cout))
     }
 
     /// `act(conv(x) + bias + residual)` on the direct kernel into a new map with `out_pad`
@@ -363,6 +363,9 @@ impl Units {
         use std::arch::x86_64::*;
         let zero = _mm512_setzero_ps();
         for (p, acc_p) in acc.iter().enumerate() {
+            // `v` also places the bias and output vectors; kept as the index loop the kernel's
+            // codegen was measured with.
+            #[allow(clippy::needless_range_loop)]
             for v in 0..NV {
                 let at = p * self.cout + v * N_TILE;
                 // SAFETY: the caller's bounds.

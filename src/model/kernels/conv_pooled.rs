@@ -113,7 +113,7 @@ fn banded(conv: &ConvWeights, (batch, oh, ow): (usize, usize, usize), out_pad: u
                         Some(d) => unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<f32>>(), pw * cout) },
                         None => &mut pooled[..],
                     };
-                    max_row(row, &scratch, src, cout);
+                    max_row(row, scratch, src, cout);
                     if let Some(d16) = dst16 {
                         // SAFETY: `max_row` wrote every value of `row`; the bf16 row as above.
                         unsafe {

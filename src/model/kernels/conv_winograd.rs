@@ -109,14 +109,14 @@ impl ConvWeights {
     /// The transformed weights, where this conv can run as F(2×2, 3×3): 3×3, stride 1,
     /// padding 1, input channels a multiple of 16 and output channels a multiple of 32, AVX-512.
     pub(super) fn pack_winograd(&self) -> Option<WinogradWeights> {
-        let shape = self.k == 3 && self.stride == 1 && self.padding == 1 && self.cin % N_TILE == 0 && self.cout % (2 * N_TILE) == 0;
+        let shape = self.k == 3 && self.stride == 1 && self.padding == 1 && self.cin.is_multiple_of(N_TILE) && self.cout.is_multiple_of(2 * N_TILE);
         (shape && available()).then(|| WinogradWeights::pack(&self.w, self.cin, self.cout))
     }
 
     /// Whether `forward` runs this conv on `x` as F(2×2, 3×3): weights transformed and an even
     /// map (the tiles cover it exactly).
     pub fn uses_winograd(&self, x: &PaddedNhwc) -> bool {
-        self.winograd.is_some() && x.h % 2 == 0 && x.w % 2 == 0 && x.pad >= 1 && x.h > 0 && x.w > 0
+        self.winograd.is_some() && x.h.is_multiple_of(2) && x.w.is_multiple_of(2) && x.pad >= 1 && x.h > 0 && x.w > 0
     }
 
     /// Back to the direct kernel for `forward` on every map (frees the transformed weights):
@@ -247,6 +247,9 @@ impl Job<'_> {
                         let (d0, d1, d2, d3) = (d[0][j], d[1][j], d[2][j], d[3][j]);
                         [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
                     });
+                    // Column `i` of all four rows of `t`, and `i` places the stores: an index
+                    // loop, as in the rest of this hot transform.
+                    #[allow(clippy::needless_range_loop)]
                     for i in 0..4 {
                         let (t0, t1, t2, t3) = (t[0][i], t[1][i], t[2][i], t[3][i]);
                         let row_i = [_mm512_sub_ps(t0, t2), _mm512_add_ps(t1, t2), _mm512_sub_ps(t2, t1), _mm512_sub_ps(t1, t3)];

@@ -125,7 +125,7 @@ simd_fn! {
             c,
         };
         #[cfg(target_arch = "x86_64")]
-        if c % 16 == 0 && super::simd::simd_level() == super::simd::SimdLevel::Avx512 {
+        if c.is_multiple_of(16) && super::simd::simd_level() == super::simd::SimdLevel::Avx512 {
             // SAFETY: the CPU has AVX-512 (checked), and AVX512-BF16 where that is taken
             // (`rounds_by_instruction`); `k`'s bounds were asserted above.
             return unsafe {
@@ -272,11 +272,11 @@ unsafe fn store_bf16<const N: usize, const BY_INSTRUCTION: bool>(dst: *mut u16, 
 #[target_feature(enable = "avx512f,avx512vl,avx512bf16")]
 #[inline]
 unsafe fn store_bf16_by_instruction(dst: *mut u16, src: *const f32) {
-    use std::arch::x86_64::{__m256i, _mm256_storeu_si256, _mm512_cvtneps_pbh, _mm512_loadu_ps};
+    use std::arch::x86_64::{__m256bh, __m256i, _mm256_storeu_si256, _mm512_cvtneps_pbh, _mm512_loadu_ps};
     // SAFETY: the contract.
     unsafe {
         let b = _mm512_cvtneps_pbh(_mm512_loadu_ps(src));
-        _mm256_storeu_si256(dst.cast::<__m256i>(), std::mem::transmute::<_, __m256i>(b));
+        _mm256_storeu_si256(dst.cast::<__m256i>(), std::mem::transmute::<__m256bh, __m256i>(b));
     }
 }
 
@@ -465,7 +465,7 @@ mod tests {
                 s ^= s << 13;
                 s ^= s >> 17;
                 s ^= s << 5;
-                if s % 11 == 0 { 0.0 } else { (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0 }
+                if s.is_multiple_of(11) { 0.0 } else { (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0 }
             })
             .collect()
     }
@@ -487,7 +487,7 @@ mod tests {
                     x: [0, 1, 2].map(|dy| x[dy * (w + 2) * c..].as_ptr()),
                     taps: taps.as_ptr(),
                     bias: bias.as_ptr(),
-                    res: with_res.then(|| ResidualPtr::F32(res.as_ptr())),
+                    res: with_res.then_some(ResidualPtr::F32(res.as_ptr())),
                     dst: Some(d32.as_mut_ptr()),
                     dst16: Some(d16.as_mut_ptr()),
                     relu,

@@ -63,7 +63,7 @@ simd_fn! {
     /// registers, written once. `src`: where the three input rows start (at the padded column
     /// left of the first pixel's window) in `x`.
     pub(super) fn max_row(dst: &mut [MaybeUninit<f32>], x: &[f32], src: [usize; 3], c: usize) {
-        if c % 16 == 0 {
+        if c.is_multiple_of(16) {
             // Every run is 16 channels: as fixed-size arrays each tap is one vector maximum.
             // Over runs of run-time length (below) the stem's pool took as long as its conv
             // (log entry 65).

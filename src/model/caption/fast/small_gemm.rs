@@ -59,7 +59,7 @@ impl PackedWeight {
     /// Stream the weight as f16 from now on (see the module docs). Fails, changing nothing,
     /// if a weight is outside f16's range.
     pub fn enable_half(&mut self) -> Result<(), String> {
-        if let Some(v) = self.data.iter().find(|v| !(v.abs() <= F16_MAX)) {
+        if let Some(v) = self.data.iter().find(|v| v.is_nan() || v.abs() > F16_MAX) {
             return Err(format!("a weight ({v}) is outside half precision's range (±{F16_MAX})"));
         }
         self.half = Some(self.data.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect());
