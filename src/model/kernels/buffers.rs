@@ -123,31 +123,37 @@ impl<T> BufferPool<T> {
     }
 }
 
-/// A per-thread f32 scratch of `len` values, kept for the thread's next call: the banded
-/// kernels (`conv_smoothed`, `conv_pooled`) hold a band's conv rows in it. A fresh
-/// `vec![0.0; len]` per task cost a 640 KB zero-fill (or fresh pages) each time, ≈ 0.1 ms of
-/// every banded unit on the paper crop variant (docs/PERFORMANCE.md, log entry 55). Its values
-/// are whatever the thread's last call left, so callers must write every value before reading
-/// it; debug builds fill it with NaN on every call so a value read before it is written shows
-/// in the tests' bit-for-bit comparisons.
+/// A per-thread f32 scratch of `len` values starting on a 64-byte line (`AlignedF32`), kept
+/// for the thread's next call: the banded kernels (`conv_smoothed`, `conv_pooled`) hold a
+/// band's conv rows in it. A fresh `vec![0.0; len]` per task cost a 640 KB zero-fill (or fresh
+/// pages) each time, ≈ 0.1 ms of every banded unit on the paper crop variant
+/// (docs/PERFORMANCE.md, log entry 55). The line is not left to the allocator: a scratch 16
+/// bytes off a line (where `malloc` puts it in a thread arena or a fresh mapping) splits every
+/// tile row stored into it and every vector the depthwise loads from it, and made the six-crop
+/// stem ≈ 25 % slower on the thread whose buffer landed there (log entry 85). Its values are
+/// whatever the thread's last call left, so callers must write every value before reading it;
+/// debug builds fill it with NaN on every call so a value read before it is written shows in
+/// the tests' bit-for-bit comparisons.
 pub(crate) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     thread_local! {
-        static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+        static SCRATCH: std::cell::RefCell<AlignedF32> = std::cell::RefCell::new(AlignedF32::zeros(0));
     }
+    let run = |scratch: &mut [f32]| {
+        if cfg!(debug_assertions) {
+            scratch.fill(f32::NAN);
+        }
+        f(scratch)
+    };
     SCRATCH.with(|cell| match cell.try_borrow_mut() {
         Ok(mut buf) => {
-            if buf.len() < len {
-                buf.resize(len, 0.0);
+            if buf.as_slice().len() < len {
+                *buf = AlignedF32::zeros(len);
             }
-            let scratch = &mut buf[..len];
-            if cfg!(debug_assertions) {
-                scratch.fill(f32::NAN);
-            }
-            f(scratch)
+            run(&mut buf.as_mut_slice()[..len])
         }
         // Used again on this thread before the first use returned (a nested parallel call
         // ran another task here): a buffer of its own.
-        Err(_) => f(&mut vec![if cfg!(debug_assertions) { f32::NAN } else { 0.0 }; len]),
+        Err(_) => run(AlignedF32::zeros(len).as_mut_slice()),
     })
 }
 
@@ -159,6 +165,20 @@ pub(crate) static BF16_MAPS: BufferPool<u16> = BufferPool::new(MAX_POOLED);
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every scratch starts on a 64-byte line: the first, a grown one, a smaller one from the
+    /// grown buffer, and one nested inside another (a buffer of its own).
+    #[test]
+    fn every_scratch_starts_on_a_line() {
+        let on_line = |s: &mut [f32]| s.as_ptr() as usize % 64 == 0;
+        for len in [1, 1000, 163_328, 5, 332_800, 17] {
+            assert!(with_scratch(len, |s| s.len() == len && on_line(s)), "len {len}");
+        }
+        assert!(with_scratch(4096, |outer| {
+            let inner_ok = with_scratch(777, |inner| inner.len() == 777 && on_line(inner) && inner.as_ptr() != outer.as_ptr());
+            inner_ok && on_line(outer)
+        }));
+    }
 
     #[test]
     fn large_buffers_come_back_best_fit_and_the_pool_stays_bounded() {

@@ -111,6 +111,11 @@ unsafe fn gemm_nhwc(rows: usize, cout: usize, k: usize, out: *mut f32, accumulat
 }
 
 impl ConvWeights {
+    /// Weight values (`k·k·Cin·Cout`): what a kernel streams per pass, times its element size.
+    pub fn weight_count(&self) -> usize {
+        self.k * self.k * self.cin * self.cout
+    }
+
     /// From candle's `[Cout, Cin, k, k]` weight and an optional `[Cout]` bias.
     pub fn from_oihw(weight: &Tensor, bias: Option<&Tensor>, stride: usize, padding: usize) -> Result<Self> {
         let (cout, cin, k, k2) = weight.dims4()?;

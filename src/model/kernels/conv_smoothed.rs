@@ -28,6 +28,25 @@ use super::epilogue::Epilogue;
 /// Scratch per task: the band's conv rows, kept well inside a core's 2 MB L2 beside the input
 /// rows and weights the conv streams.
 const SCRATCH_BYTES: usize = 640 << 10;
+/// Weights this large cannot stay in a core's L2 (2 MB) from one band to the next: each band
+/// streams all of them from L3 again.
+const STREAMED_WEIGHT_BYTES: usize = 2 << 20;
+/// The scratch where the weights stream: bands of more rows, so fewer passes over the weights,
+/// at the cost of the input rows' and the scratch's room in L2. The paper crop variant's
+/// 512-channel layer (4.7 MB of bf16 weights, 28-row maps in 14-row strips) then runs a strip
+/// in one band instead of three: its conv + CBS unit 13–18 % faster with six crops; 1.5 MB
+/// measured the same (log entry 85).
+const STREAMING_SCRATCH_BYTES: usize = 1152 << 10;
+
+/// The scratch of a band pass over a conv with `weight_bytes` of weights (as its kernel reads
+/// them).
+fn band_scratch_bytes(weight_bytes: usize) -> usize {
+    if weight_bytes > STREAMED_WEIGHT_BYTES {
+        STREAMING_SCRATCH_BYTES
+    } else {
+        SCRATCH_BYTES
+    }
+}
 /// Strips have at least this many rows (each strip recomputes one or two conv rows).
 const MIN_STRIP_ROWS: usize = 16;
 
@@ -39,7 +58,7 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
     let (batch, h, w, c, pad) = xb.geometry();
     let (oh, ow) = conv.check_output(batch, h, w, c, pad, Epilogue::default(), 1)?;
     let plan = SegmentPlan::new(conv, xb, (oh, ow, 1));
-    banded(conv, dw, (batch, oh, ow), ep, out_pad, outputs, &|b, rows, top, scratch| {
+    banded(conv, dw, (batch, oh, ow), ep, out_pad, outputs, conv.weight_count() * 2, &|b, rows, top, scratch| {
         // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
         unsafe { conv.run_rows_into(tiles, xb, Epilogue::default(), &plan, b, rows, (oh, ow), top, scratch) }
     })
@@ -53,7 +72,7 @@ pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf1
 pub fn f32_bands_pay(conv: &ConvWeights, x: &PaddedNhwc) -> bool {
     let Ok((oh, ow)) = conv.out_size(x.h, x.w) else { return false };
     let map_bytes = x.batch * (oh + 2) * (ow + 2) * conv.cout * 4;
-    let weight_bytes = conv.k * conv.k * conv.cin * conv.cout * 4;
+    let weight_bytes = conv.weight_count() * 4;
     conv.is_direct() && !conv.uses_winograd(x) && map_bytes >= 32 << 20 && weight_bytes <= 1 << 20
 }
 
@@ -64,15 +83,17 @@ pub fn forward_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, x: &PaddedNhw
     let panels = conv.direct_panels()?;
     let (oh, ow) = conv.check_output(x.batch, x.h, x.w, x.c, x.pad, Epilogue::default(), 1)?;
     let plan = conv.direct_plan(x, (oh, ow, 1));
-    banded(conv, dw, (x.batch, oh, ow), ep, out_pad, outputs, &|b, rows, top, scratch| {
+    banded(conv, dw, (x.batch, oh, ow), ep, out_pad, outputs, conv.weight_count() * 4, &|b, rows, top, scratch| {
         // SAFETY: `panels` are this conv's and `plan` was made for it and `x`.
         unsafe { conv.direct_rows_into(panels, x, false, &plan, b, rows, (oh, ow), top, scratch) }
     })
 }
 
 /// The bands of both precisions: the conv's rows from `conv_rows`, the depthwise and the
-/// epilogue on them, into the maps `outputs` names.
-fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, usize, usize), ep: Epilogue, out_pad: usize, outputs: Bf16Outputs, conv_rows: &BandRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+/// epilogue on them, into the maps `outputs` names. `weight_bytes`: the conv's weights as its
+/// kernel reads them (bf16 or f32).
+#[allow(clippy::too_many_arguments)]
+fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, usize, usize), ep: Epilogue, out_pad: usize, outputs: Bf16Outputs, weight_bytes: usize, conv_rows: &BandRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
     let cout = conv.cout;
     if dw.c != cout {
         bail!("smoothed conv: the depthwise kernel has {} channels, the conv {cout}", dw.c);
@@ -89,7 +110,8 @@ fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, us
     // A segment covers at most 16 flat positions, so one chosen for a row range writes at
     // most 15 pixels either side of it: `margin` rows of slack above and below the window.
     let margin = 15usize.div_ceil(owp1);
-    let band = (SCRATCH_BYTES / (row_len * 4)).saturating_sub(2 + 2 * margin).clamp(1, oh);
+    let scratch_bytes = band_scratch_bytes(weight_bytes);
+    let band = (scratch_bytes / (row_len * 4)).saturating_sub(2 + 2 * margin).clamp(1, oh);
     let scratch_rows = band + 2 + 2 * margin;
 
     let mut out = outputs.f32().then(|| PaddedNhwc::unfilled(batch, oh, ow, cout, out_pad));
