@@ -34,8 +34,8 @@ const STREAMED_WEIGHT_BYTES: usize = 2 << 20;
 /// The scratch where the weights stream: bands of more rows, so fewer passes over the weights,
 /// at the cost of the input rows' and the scratch's room in L2. The paper crop variant's
 /// 512-channel layer (4.7 MB of bf16 weights, 28-row maps in 14-row strips) then runs a strip
-/// in one band instead of three: its conv + CBS unit 13–18 % faster with six crops; 1.5 MB
-/// measured the same (log entry 85).
+/// in one band instead of three: its conv + CBS unit ≈ 16 % faster with six crops (9.2 → 7.7
+/// ms); 1.5 MB measured the same, bigger bands for 1.2 MB of weights nothing (log entry 85).
 const STREAMING_SCRATCH_BYTES: usize = 1152 << 10;
 
 /// The scratch of a band pass over a conv with `weight_bytes` of weights (as its kernel reads
