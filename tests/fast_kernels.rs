@@ -515,7 +515,7 @@ fn check_banded_maps(name: &str, outputs: Bf16Outputs, (got, got16): (Option<Pad
 
 /// The shapes of the smoothed-unit tests: wide maps (several bands per strip), narrow ones
 /// (more rows of slack), the 3-channel stem, stride 2, a 1×1/2 shortcut with an odd tile count,
-/// and weights over 2 MB (the larger scratch of streamed weights: three bands of 5 rows).
+/// and weights over 2 MB (the larger scratch of streamed weights: three bands in the strip).
 const SMOOTHED_CASES: [Case; 6] = [
     Case { batch: 1, cin: 16, cout: 64, h: 40, w: 200, k: 3, stride: 1, pad: 1 },
     Case { batch: 1, cin: 256, cout: 512, h: 12, w: 60, k: 3, stride: 1, pad: 1 },

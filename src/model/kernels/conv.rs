@@ -111,7 +111,8 @@ unsafe fn gemm_nhwc(rows: usize, cout: usize, k: usize, out: *mut f32, accumulat
 }
 
 impl ConvWeights {
-    /// Weight values (`k·k·Cin·Cout`): what a kernel streams per pass, times its element size.
+    /// Weight values (`k·k·Cin·Cout`); times the element size, the bytes a kernel streams on
+    /// each pass over the weights.
     pub fn weight_count(&self) -> usize {
         self.k * self.k * self.cin * self.cout
     }
