@@ -4,6 +4,7 @@
 //! the one place percentiles are computed.
 //! `bench/compare.sh` runs the same workloads in PyTorch, ONNX Runtime and OpenVINO.
 
+pub mod cpu_time;
 pub mod flops;
 pub mod input;
 pub mod model;

@@ -58,6 +58,8 @@ pub struct ServerBenchOptions {
     pub dtype: super::model::BenchDtype,
     /// Where the in-process server's model runs (`model::device::open`).
     pub device: String,
+    /// The in-process server's `serve --spin-ms`.
+    pub spin_ms: u64,
 }
 
 /// The in-process server's session log.
@@ -133,6 +135,9 @@ pub struct StreamRun {
     pub wire: Option<Summary>,
     pub rss_start_bytes: Option<u64>,
     pub rss_end_bytes: Option<u64>,
+    /// CPU seconds this process used per second of the run (user + system, all threads; in
+    /// process: the server and the clients together). 2.0 = both cores of this VM busy.
+    pub cpu_per_second: Option<f64>,
     /// (seconds since start, reports so far, RSS bytes), once a second.
     pub rss_timeline: Vec<(f64, usize, u64)>,
     /// (frames sent so far, all streams, RSS bytes) when the count reached each of
@@ -148,6 +153,8 @@ pub struct ServerBenchReport {
     pub threads: usize,
     /// Whether the compute workers were pinned to cores of their own (`SURGSCENE_PIN_THREADS`).
     pub threads_pinned: bool,
+    /// The in-process server's `serve --spin-ms` (None against a running server).
+    pub spin_ms: Option<u64>,
     /// `in-process` or the URL given.
     pub target: String,
     pub model: Value,
@@ -365,6 +372,7 @@ async fn run_streams(url: &str, n: usize, frames: Arc<Vec<BenchFrame>>, o: &Serv
     }
     let rss = || if in_process { super::rss::read().map(|r| r.current_bytes) } else { None };
     let rss_start = rss();
+    let cpu_start = super::cpu_time::process_seconds();
     let start = Instant::now();
     let end = start + o.duration;
     let answered_total = Arc::new(AtomicUsize::new(0));
@@ -404,6 +412,8 @@ async fn run_streams(url: &str, n: usize, frames: Arc<Vec<BenchFrame>>, o: &Serv
     let timeline = if in_process { sampler.await.unwrap_or_default() } else { Vec::new() };
     let mut run = summarise(n, o, &results, start, rss_start, rss(), timeline);
     run.rss_at_sent = std::mem::take(&mut *milestones.taken.lock().expect("milestones"));
+    let wall = start.elapsed().as_secs_f64();
+    run.cpu_per_second = cpu_start.zip(super::cpu_time::process_seconds()).map(|(a, b)| (b - a) / wall);
     Ok(run)
 }
 
@@ -467,6 +477,7 @@ fn summarise(
         wire: Summary::of(&wire),
         rss_start_bytes: rss_start,
         rss_end_bytes: rss_end,
+        cpu_per_second: None,
         rss_timeline,
         rss_at_sent: Vec::new(),
     }
@@ -508,7 +519,7 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
                 };
                 // As `serve` does by default: the streams' first frames are not its cold ones.
                 crate::engine::warmup::warm_up_and_log(&model, crate::engine::warmup::DEFAULT_WARMUP_FRAMES);
-                let cfg = crate::server::ServerConfig { addr: "127.0.0.1:0".parse().expect("loopback"), data_dir, ..Default::default() };
+                let cfg = crate::server::ServerConfig { addr: "127.0.0.1:0".parse().expect("loopback"), data_dir, spin_ms: o.spin_ms, ..Default::default() };
                 let server = crate::server::Server::bind(Arc::new(model), cfg).await?;
                 let addr = server.local_addr();
                 let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -540,6 +551,7 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
             cpu: super::cpu_model(),
             threads: o.threads,
             threads_pinned: crate::model::kernels::threads::pinned(),
+            spin_ms: o.server.is_none().then_some(o.spin_ms),
             target,
             model: model_info,
             frame: [o.frame.0, o.frame.1],
@@ -557,11 +569,15 @@ pub fn run(o: &ServerBenchOptions) -> anyhow::Result<ServerBenchReport> {
 pub fn render_text(r: &ServerBenchReport) -> String {
     let mb = |b: Option<u64>| b.map(|v| format!("{:.1} MiB", super::rss::mib(v))).unwrap_or_else(|| "n/a".into());
     let mut s = format!(
-        "surgscene bench server: {} | {} | threads {}{} | frame {}x{} {} ({} bytes), {} boxes | RSS after start {} | sessions {}\n",
+        "surgscene bench server: {} | {} | threads {}{}{} | frame {}x{} {} ({} bytes), {} boxes | RSS after start {} | sessions {}\n",
         r.target,
         r.cpu,
         r.threads,
         if r.threads_pinned { " (pinned)" } else { "" },
+        match r.spin_ms {
+            Some(ms) if ms > 0 => format!(", spinning {ms} ms after each frame"),
+            _ => String::new(),
+        },
         r.frame[0],
         r.frame[1],
         r.encoding.name(),
@@ -596,6 +612,9 @@ pub fn render_text(r: &ServerBenchReport) -> String {
             s += &format!("  stream {i}: {}\n", q(p));
         }
         s += &format!("  RSS start {} end {}", mb(run.rss_start_bytes), mb(run.rss_end_bytes));
+        if let Some(c) = run.cpu_per_second {
+            s += &format!(" | CPU {c:.2} s per s (this process)");
+        }
         for (sent, bytes) in &run.rss_at_sent {
             s += &format!(", at {sent} frames sent {}", mb(Some(*bytes)));
         }

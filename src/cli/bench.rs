@@ -178,6 +178,10 @@ pub struct ServerArgs {
     /// `--features cuda` (as `serve --device`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// The in-process server's compute workers busy-wait this many ms after each frame (as
+    /// `serve --spin-ms`; 0: they sleep).
+    #[arg(long, default_value_t = 0)]
+    pub spin_ms: u64,
     #[arg(long)]
     pub json: bool,
 }
@@ -275,6 +279,7 @@ fn server(a: ServerArgs) -> anyhow::Result<()> {
         },
         dtype: a.dtype,
         device: a.device,
+        spin_ms: a.spin_ms,
     };
     print_report(&crate::bench::server::run(&opts)?, a.json, crate::bench::server::render_text)
 }

@@ -73,6 +73,12 @@ pub struct Args {
     pub max_batch_wait_ms: Option<u64>,
     #[arg(long, env = "SURGSCENE_WORKERS")]
     pub workers: Option<usize>,
+    /// After each frame, keep the compute workers busy-waiting up to this many ms for the next
+    /// one instead of sleeping (as OpenMP's KMP_BLOCKTIME). Above the frame interval (e.g. 100
+    /// at 15 fps) the cores stay awake while a stream is live: lower and steadier latency where
+    /// an idle core is halted or lent to another guest, for two busy cores. 0 (default): sleep.
+    #[arg(long, env = "SURGSCENE_SPIN_MS")]
+    pub spin_ms: Option<u64>,
     #[arg(long, env = "SURGSCENE_MAX_CONNECTIONS")]
     pub max_connections: Option<usize>,
     #[arg(long, env = "SURGSCENE_REQUEST_TIMEOUT_MS")]
@@ -117,7 +123,7 @@ impl Args {
             ($($field:ident => $target:expr),* $(,)?) => { $(if let Some(v) = self.$field.clone() { $target = v; })* };
         }
         set!(addr => c.addr, log_format => c.log_format, queue_capacity => c.queue_capacity, max_batch => c.max_batch,
-             max_batch_wait_ms => c.max_batch_wait_ms, workers => c.workers, max_connections => c.max_connections,
+             max_batch_wait_ms => c.max_batch_wait_ms, workers => c.workers, spin_ms => c.spin_ms, max_connections => c.max_connections,
              request_timeout_ms => c.request_timeout_ms, ping_interval_ms => c.ping_interval_ms,
              shutdown_grace_ms => c.shutdown_grace_ms, max_body_bytes => c.limits.max_body_bytes,
              max_image_width => c.limits.max_image_width, max_image_height => c.limits.max_image_height,

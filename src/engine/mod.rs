@@ -38,11 +38,14 @@ pub struct EngineConfig {
     pub workers: usize,
     /// Preparer threads, decoding and preprocessing frames ahead of the workers.
     pub preparers: usize,
+    /// After each batch the compute pool's workers busy-wait this long for the next frame
+    /// instead of sleeping (`serve --spin-ms`; `kernels::threads::spin_workers`). Zero: they sleep.
+    pub spin: Duration,
 }
 
 impl Default for EngineConfig {
     fn default() -> Self {
-        Self { queue_capacity: 64, max_batch: 8, max_batch_wait: Duration::ZERO, workers: 1, preparers: 1 }
+        Self { queue_capacity: 64, max_batch: 8, max_batch_wait: Duration::ZERO, workers: 1, preparers: 1, spin: Duration::ZERO }
     }
 }
 
@@ -139,13 +142,14 @@ impl Engine {
                     .spawn(move || preparer::run(model, queue, stats))?,
             );
         }
+        let running = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         for i in 0..cfg.workers.max(1) {
             let (model, queue, stats) = (model.clone(), queue.clone(), stats.clone());
-            let (max_batch, max_wait) = (cfg.max_batch.max(1), cfg.max_batch_wait);
+            let batching = worker::Batching { max_batch: cfg.max_batch.max(1), max_wait: cfg.max_batch_wait, spin: cfg.spin, running: running.clone() };
             workers.push(
                 std::thread::Builder::new()
                     .name(format!("surgscene-engine-{i}"))
-                    .spawn(move || worker::run(model, queue, stats, max_batch, max_wait))?,
+                    .spawn(move || worker::run(model, queue, stats, batching))?,
             );
         }
         Ok(Engine { queue, stats, info, workers: Mutex::new(workers) })
@@ -297,8 +301,72 @@ mod tests {
     fn start(capacity: usize, max_batch: usize) -> (Engine, std::sync::mpsc::Sender<()>, Arc<Echo>) {
         let (tx, rx) = std::sync::mpsc::channel();
         let model = Arc::new(Echo { gate: Mutex::new(rx), batches: Mutex::default(), calls: AtomicUsize::new(0) });
-        let cfg = EngineConfig { queue_capacity: capacity, max_batch, max_batch_wait: Duration::from_millis(1), workers: 1, preparers: 1 };
+        let cfg = EngineConfig { queue_capacity: capacity, max_batch, max_batch_wait: Duration::from_millis(1), workers: 1, preparers: 1, spin: Duration::ZERO };
         (Engine::start(model.clone(), &cfg).unwrap(), tx, model)
+    }
+
+    /// Uses the compute pool as the real model does: from the preparer (a parallel loop started
+    /// outside the pool) and from the worker (`in_pool`).
+    struct PoolUser;
+
+    impl FrameModel for PoolUser {
+        fn info(&self) -> ModelInfo {
+            ModelInfo {
+                name: "pool-user".into(),
+                variant: "frame".into(),
+                node_classes: vec![],
+                interactions: vec![],
+                vocab_size: 0,
+                weights_hash: String::new(),
+                caption_regions: 6,
+                precision: None,
+                device: None,
+            }
+        }
+        fn prepare(&self, frame: &mut FrameInput) -> Result<(), ModelError> {
+            use rayon::prelude::*;
+            let sum: u32 = (0..frame.image.width()).into_par_iter().sum();
+            frame.boxes[0].label = sum.to_string();
+            Ok(())
+        }
+        fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {
+            use rayon::prelude::*;
+            frames
+                .iter()
+                .map(|f| {
+                    let sum: u32 = crate::model::kernels::in_pool(|| (0..f.image.width()).into_par_iter().sum());
+                    Ok(Report {
+                        nodes: vec![],
+                        edges: vec![],
+                        caption: format!("{} {sum}", f.boxes[0].label),
+                        timings_ms: Default::default(),
+                        notes: vec![],
+                        model: None,
+                        session: None,
+                        seq: None,
+                    })
+                })
+                .collect()
+        }
+    }
+
+    #[test]
+    fn spinning_workers_never_hold_up_a_frame() {
+        let _one = crate::model::kernels::threads::SPIN_TESTS.lock().unwrap_or_else(|p| p.into_inner());
+        let cfg = EngineConfig { spin: Duration::from_secs(20), ..EngineConfig::default() };
+        let engine = Engine::start(Arc::new(PoolUser), &cfg).unwrap();
+        let t = std::time::Instant::now();
+        for w in [100u32, 200, 300] {
+            let rx = engine.submit(frame(w), Some(1)).unwrap();
+            let want = (0..w).sum::<u32>();
+            assert_eq!(caption(rx).unwrap(), format!("{want} {want}"));
+            // The batch's end started a 20 s spin (where the pool has two threads); the next frame
+            // must not wait for it, neither in its preprocessing nor in the model.
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        assert!(t.elapsed() < Duration::from_secs(15), "frames waited for the spin: {:?}", t.elapsed());
+        engine.shutdown();
+        crate::model::kernels::threads::stop_spinning();
     }
 
     fn wait_for_calls(m: &Echo, n: usize) {

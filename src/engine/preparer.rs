@@ -51,6 +51,10 @@ fn prepare(model: &dyn FrameModel, payload: Payload, job: &mut Job) -> Result<Fr
     };
     job.timing.decode_ms = t.elapsed().as_secs_f64() * 1e3;
     let t = Instant::now();
+    // Preprocessing may hand work to the pool: workers still spinning after the last batch
+    // (`EngineConfig::spin`) go back to it. They spun through the decode above, which runs
+    // here alone (a strip decode shares its parts and stops them itself).
+    crate::model::kernels::threads::stop_spinning();
     catch_unwind(AssertUnwindSafe(|| model.prepare(&mut input))).map_err(|p| panicked("preprocessing", p))??;
     job.timing.preprocess_ms = t.elapsed().as_secs_f64() * 1e3;
     Ok(input)

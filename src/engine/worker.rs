@@ -3,7 +3,7 @@
 //! frame at a time to find it, and the thread keeps serving.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -14,9 +14,23 @@ use super::{Outcome, Payload};
 use crate::model::error::ModelError;
 use crate::protocol::Report;
 
-pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<EngineStats>, max_batch: usize, max_wait: Duration) {
-    while let Some(batch) = queue.next_batch(max_batch, max_wait) {
+/// How a worker forms batches, and keeps the pool awake between them.
+pub(crate) struct Batching {
+    pub max_batch: usize,
+    pub max_wait: Duration,
+    /// `EngineConfig::spin`.
+    pub spin: Duration,
+    /// Batches running now, on all workers: the pool spins only when none is.
+    pub running: Arc<AtomicUsize>,
+}
+
+pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<EngineStats>, b: Batching) {
+    while let Some(batch) = queue.next_batch(b.max_batch, b.max_wait) {
         let started = Instant::now();
+        // Counted before a spin is stopped, so one started by another worker either sees this
+        // batch (`spin_workers`' `busy`) or is stopped here.
+        b.running.fetch_add(1, Ordering::AcqRel);
+        crate::model::kernels::threads::stop_spinning();
         let n = batch.len();
         let mut replies = Vec::with_capacity(n);
         let mut inputs = Vec::with_capacity(n);
@@ -50,6 +64,11 @@ pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<E
             let _ = reply.send(Outcome::Done { result: result.map(Box::new), timings, batch_size: n, frame });
         }
         drop(spent);
+        // Keep the pool's cores awake for the next frame (`EngineConfig::spin`), unless
+        // another worker's batch is on the pool.
+        if b.running.fetch_sub(1, Ordering::AcqRel) == 1 {
+            crate::model::kernels::threads::spin_workers(b.spin, || b.running.load(Ordering::Acquire) > 0);
+        }
     }
 }
 

@@ -40,6 +40,11 @@ pub struct ServerConfig {
     pub max_batch_wait_ms: u64,
     /// Engine threads, each running batches on the shared model.
     pub workers: usize,
+    /// After each batch the compute workers busy-wait up to this long for the next frame
+    /// instead of sleeping. 0 (default): they sleep. Lower, steadier latency for a live stream on
+    /// a shared or power-managed host, at the price of the compute cores busy while it runs
+    /// (docs/PERFORMANCE.md, log entry 86).
+    pub spin_ms: u64,
     /// Concurrent HTTP requests plus open WebSocket connections; beyond it: 503.
     pub max_connections: usize,
     /// Whole-request deadline for HTTP routes (408 after it).
@@ -71,6 +76,7 @@ impl Default for ServerConfig {
             queue_capacity: 64,
             max_batch: 8,
             max_batch_wait_ms: 0,
+            spin_ms: 0,
             workers: 1,
             max_connections: 256,
             request_timeout_ms: 30_000,
@@ -98,6 +104,7 @@ impl ServerConfig {
             max_batch_wait: Duration::from_millis(self.max_batch_wait_ms),
             workers: self.workers,
             preparers: 1,
+            spin: Duration::from_millis(self.spin_ms),
         }
     }
 }

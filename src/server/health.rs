@@ -35,6 +35,7 @@ pub async fn model(State(st): State<AppState>) -> Json<serde_json::Value> {
             "max_batch": cfg.max_batch,
             "max_batch_wait_ms": cfg.max_batch_wait_ms,
             "workers": cfg.workers,
+            "spin_ms": cfg.spin_ms,
         },
     }))
 }

@@ -136,6 +136,7 @@ pub fn share_parts(parts: usize, work: impl Fn(usize) + Sync) {
     if parts == 0 {
         return;
     }
+    stop_spinning();
     let work: &(dyn Fn(usize) + Sync) = &work;
     // SAFETY (of the lifetime erasure): the pointer is dereferenced only by a thread holding a
     // claimed part, and this function returns only after every claimed part is done.
@@ -197,12 +198,137 @@ impl Parts {
 /// pool and border pass of the trunk; hundreds of small splits in a beam search). From a
 /// worker the loops are work-stealing splits, and the caller's thread is woken once.
 pub fn in_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    stop_spinning();
     if rayon::current_num_threads() > 1 && rayon::current_thread_index().is_none() {
         let mut out = None;
         rayon::scope(|_| out = Some(f()));
         out.expect("rayon::scope ran its body")
     } else {
         f()
+    }
+}
+
+/// `PAUSE`s between two yields of a spinning worker (≈ 12 µs on Sapphire Rapids). Measured
+/// with `bench server` (log entry 86): 16 cost 10 s of system time in 20 s; 4,096 let the
+/// decoder and the connection tasks wait for the core and widened the tail again.
+const SPIN_PAUSES_PER_YIELD: usize = 256;
+
+/// Bumped whenever work arrives (`stop_spinning`): spinning workers see it and return to the
+/// pool at once.
+static WORK_EPOCH: AtomicUsize = AtomicUsize::new(0);
+/// Workers of the current spin that have not left it yet (`spin_workers`).
+static SPINNERS: AtomicUsize = AtomicUsize::new(0);
+
+/// Keep every worker of the pool busy-waiting for up to `window`, or until `stop_spinning`,
+/// instead of letting it sleep; returns at once (the spin runs on the workers). Started by the
+/// engine after each batch (`serve --spin-ms`); does nothing (and returns false) while a spin is
+/// still running, with one pool thread, or when `busy`.
+///
+/// Why (docs/PERFORMANCE.md, log entry 86): on this shared VM a core whose threads all sleep
+/// through the gap between two frames (66 ms at 15 fps) is halted, and the next frame then ran
+/// 15–25 % slower and with a wider tail, as if its caches had been emptied — spinning only for
+/// the last 2–10 ms before the frame did not help, spinning the whole gap did. It is OpenMP's
+/// `KMP_BLOCKTIME` (200 ms in Intel's runtime, which OpenVINO's and PyTorch's builds spin
+/// through between inferences): the price is every worker's core busy while a stream is live.
+/// The spin yields the core on every round, so the decoder and the connection tasks that share
+/// these cores run as soon as they are woken.
+///
+/// `busy` is asked after this spin's start is fixed: work that began before returns true there,
+/// and work that begins after ends the spin through `stop_spinning` (so a spin never holds the
+/// pool while work is on it).
+pub fn spin_workers(window: std::time::Duration, busy: impl Fn() -> bool) -> bool {
+    let workers = rayon::current_num_threads();
+    // Every worker of the last spin counts until it has left: at most one spin at a time.
+    if window.is_zero() || workers < 2 || SPINNERS.compare_exchange(0, workers, Ordering::AcqRel, Ordering::Acquire).is_err() {
+        return false;
+    }
+    let epoch = WORK_EPOCH.load(Ordering::Acquire);
+    if busy() {
+        SPINNERS.store(0, Ordering::Release);
+        return false;
+    }
+    let deadline = std::time::Instant::now() + window;
+    rayon::spawn_broadcast(move |_| {
+        while WORK_EPOCH.load(Ordering::Acquire) == epoch && std::time::Instant::now() < deadline {
+            for _ in 0..SPIN_PAUSES_PER_YIELD {
+                std::hint::spin_loop();
+            }
+            std::thread::yield_now();
+        }
+        SPINNERS.fetch_sub(1, Ordering::AcqRel);
+    });
+    true
+}
+
+/// End any `spin_workers` spin now: work has arrived (a frame submitted, a batch starting).
+/// Costs one atomic add; call it before handing the pool work.
+pub fn stop_spinning() {
+    WORK_EPOCH.fetch_add(1, Ordering::AcqRel);
+}
+
+/// Workers spinning now (for tests and the health report).
+pub fn spinning_workers() -> usize {
+    SPINNERS.load(Ordering::Acquire)
+}
+
+/// The spin tests (here and the engine's) start the pool's one spin: one at a time.
+#[cfg(test)]
+pub(crate) static SPIN_TESTS: Mutex<()> = Mutex::new(());
+
+#[cfg(test)]
+mod spin_tests {
+    use std::time::{Duration, Instant};
+
+    use rayon::prelude::*;
+
+    use super::*;
+
+    fn wait_for_no_spin() {
+        let t = Instant::now();
+        while spinning_workers() > 0 {
+            assert!(t.elapsed() < Duration::from_secs(30), "a spin outlived its 20 s window");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    #[test]
+    fn a_spin_gives_the_pool_back_as_soon_as_work_arrives() {
+        let _one = SPIN_TESTS.lock().unwrap_or_else(|p| p.into_inner());
+        wait_for_no_spin();
+        if rayon::current_num_threads() < 2 {
+            assert!(!spin_workers(Duration::from_secs(20), || false), "nothing to keep awake with one thread");
+            return;
+        }
+        let t = Instant::now();
+        assert!(spin_workers(Duration::from_secs(20), || false));
+        assert_eq!(spinning_workers(), rayon::current_num_threads());
+        assert!(!spin_workers(Duration::from_secs(20), || false), "a second spin beside the first");
+        // Pool work from outside ends the spin first: it runs now, not in 20 s.
+        let sum: u64 = in_pool(|| (0..10_000u64).into_par_iter().sum());
+        assert_eq!(sum, 10_000 * 9_999 / 2);
+        wait_for_no_spin();
+        assert!(spin_workers(Duration::from_secs(20), || false));
+        let hits = AtomicUsize::new(0);
+        share_parts(8, |_| {
+            hits.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(hits.load(Ordering::Relaxed), 8);
+        wait_for_no_spin();
+        assert!(t.elapsed() < Duration::from_secs(15), "the 20 s spins held the pool: {:?}", t.elapsed());
+    }
+
+    #[test]
+    fn a_spin_ends_by_itself_and_none_starts_beside_busy_work() {
+        let _one = SPIN_TESTS.lock().unwrap_or_else(|p| p.into_inner());
+        wait_for_no_spin();
+        assert!(!spin_workers(Duration::from_secs(20), || true));
+        assert_eq!(spinning_workers(), 0);
+        assert!(!spin_workers(Duration::ZERO, || false));
+        if rayon::current_num_threads() < 2 {
+            return;
+        }
+        assert!(spin_workers(Duration::from_millis(30), || false));
+        wait_for_no_spin();
     }
 }
 
