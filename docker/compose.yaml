@@ -21,6 +21,10 @@ services:
       SURGSCENE_API_KEYS_FILE: /run/secrets/api_keys
       SURGSCENE_LOG_FORMAT: json
       SURGSCENE_WORKERS: "1"
+      # One camera on a box of its own: pin the compute workers and keep them awake between
+      # frames (lower, steadier latency for both cores busy while a stream is live; docs/DEPLOY.md).
+      # SURGSCENE_PIN_THREADS: "auto"
+      # SURGSCENE_SPIN_MS: "100"
       SURGSCENE_QUEUE_CAPACITY: "64"
       SURGSCENE_DATA_DIR: /var/lib/surgscene
       SURGSCENE_RETAIN_DAYS: "30"

@@ -170,7 +170,7 @@ mod tests {
     /// grown buffer, and one nested inside another (a buffer of its own).
     #[test]
     fn every_scratch_starts_on_a_line() {
-        let on_line = |s: &mut [f32]| s.as_ptr() as usize % 64 == 0;
+        let on_line = |s: &mut [f32]| (s.as_ptr() as usize).is_multiple_of(64);
         for len in [1, 1000, 163_328, 5, 332_800, 17] {
             assert!(with_scratch(len, |s| s.len() == len && on_line(s)), "len {len}");
         }
