@@ -35,6 +35,21 @@ fn file_env_and_flags_layer_in_that_order() {
     assert!(err.contains("max_bach") && err.contains("serve.toml"), "{err}");
 }
 
+/// `--spin-ms` (busy-waiting workers between frames) is off unless asked for, from the file or
+/// the flag, and reaches the engine.
+#[test]
+fn spinning_is_off_by_default_and_set_like_the_other_engine_settings() {
+    let c = config(&[]).unwrap();
+    assert_eq!((c.spin_ms, c.engine().spin), (0, std::time::Duration::ZERO));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("serve.toml");
+    std::fs::write(&path, "spin_ms = 80\n").unwrap();
+    let p = path.to_str().unwrap();
+    assert_eq!(config(&["--config", p]).unwrap().engine().spin, std::time::Duration::from_millis(80));
+    assert_eq!(config(&["--config", p, "--spin-ms", "100"]).unwrap().spin_ms, 100);
+    assert!(config(&["--spin-ms", "-1"]).is_err(), "a negative window is refused");
+}
+
 #[test]
 fn defaults_are_loopback_and_safe() {
     let c = config(&[]).unwrap();
