@@ -224,10 +224,11 @@ static SPINNERS: AtomicUsize = AtomicUsize::new(0);
 /// engine after each batch (`serve --spin-ms`); does nothing (and returns false) while a spin is
 /// still running, with one pool thread, or when `busy`.
 ///
-/// Why (docs/PERFORMANCE.md, log entry 86): on this shared VM a core whose threads all sleep
-/// through the gap between two frames (66 ms at 15 fps) is halted, and the next frame then ran
-/// 15–25 % slower and with a wider tail, as if its caches had been emptied — spinning only for
-/// the last 2–10 ms before the frame did not help, spinning the whole gap did. It is OpenMP's
+/// Why (docs/PERFORMANCE.md, log entry 86): on this shared VM, after the pool slept through the
+/// gap between two frames (66 ms at 15 fps), the next frame took 16.2–19.4 ms p50 instead of
+/// 13.8–14.5 back to back, with a wider tail, as if its caches had been emptied (a core whose
+/// threads all sleep is halted, and the host runs others on it). Spinning only for the last
+/// 2–10 ms before the frame did not help; spinning the whole gap did. It is OpenMP's
 /// `KMP_BLOCKTIME` (200 ms in Intel's runtime, which OpenVINO's and PyTorch's builds spin
 /// through between inferences): the price is every worker's core busy while a stream is live.
 /// The spin yields the core on every round, so the decoder and the connection tasks that share
@@ -266,7 +267,7 @@ pub fn stop_spinning() {
     WORK_EPOCH.fetch_add(1, Ordering::AcqRel);
 }
 
-/// Workers spinning now (for tests and the health report).
+/// Workers of the current spin that have not left it yet (0: none is running).
 pub fn spinning_workers() -> usize {
     SPINNERS.load(Ordering::Acquire)
 }
