@@ -214,16 +214,7 @@ impl FrameModel for OracleModel {
                         Edge { subject: i, object: 0, label: labels::INTERACTIONS[o.interaction].into(), score: 0.9, scores }
                     })
                     .collect();
-                Ok(Report {
-                    nodes,
-                    edges,
-                    caption: caption.clone(),
-                    timings_ms: Default::default(),
-                    notes: vec![],
-                    model: None,
-                    session: None,
-                    seq: None,
-                })
+                Ok(Report { nodes, edges, caption: caption.clone(), ..Report::default() })
             })
             .collect()
     }

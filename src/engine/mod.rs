@@ -221,19 +221,24 @@ mod tests {
         calls: AtomicUsize,
     }
 
+    /// A frame-variant model called `name` with no classes (the engine's test models).
+    pub(crate) fn test_info(name: &str) -> ModelInfo {
+        ModelInfo {
+            name: name.into(),
+            variant: "frame".into(),
+            node_classes: vec![],
+            interactions: vec![],
+            vocab_size: 0,
+            weights_hash: String::new(),
+            caption_regions: 6,
+            precision: None,
+            device: None,
+        }
+    }
+
     impl FrameModel for Echo {
         fn info(&self) -> ModelInfo {
-            ModelInfo {
-                name: "echo".into(),
-                variant: "frame".into(),
-                node_classes: vec![],
-                interactions: vec![],
-                vocab_size: 0,
-                weights_hash: String::new(),
-                caption_regions: 6,
-                precision: None,
-                device: None,
-            }
+            test_info("echo")
         }
         fn infer_batch(&self, frames: &[FrameInput]) -> Vec<Result<Report, ModelError>> {
             self.calls.fetch_add(1, Ordering::SeqCst);
@@ -245,16 +250,7 @@ mod tests {
                     if f.image.width() == 13 {
                         panic!("unlucky frame");
                     }
-                    Ok(Report {
-                        nodes: vec![],
-                        edges: vec![],
-                        caption: f.image.width().to_string(),
-                        timings_ms: Default::default(),
-                        notes: vec![],
-                        model: None,
-                        session: None,
-                        seq: None,
-                    })
+                    Ok(Report { caption: f.image.width().to_string(), ..Report::default() })
                 })
                 .collect()
         }
@@ -311,17 +307,7 @@ mod tests {
 
     impl FrameModel for PoolUser {
         fn info(&self) -> ModelInfo {
-            ModelInfo {
-                name: "pool-user".into(),
-                variant: "frame".into(),
-                node_classes: vec![],
-                interactions: vec![],
-                vocab_size: 0,
-                weights_hash: String::new(),
-                caption_regions: 6,
-                precision: None,
-                device: None,
-            }
+            test_info("pool-user")
         }
         fn prepare(&self, frame: &mut FrameInput) -> Result<(), ModelError> {
             use rayon::prelude::*;
@@ -335,16 +321,7 @@ mod tests {
                 .iter()
                 .map(|f| {
                     let sum: u32 = crate::model::kernels::in_pool(|| (0..f.image.width()).into_par_iter().sum());
-                    Ok(Report {
-                        nodes: vec![],
-                        edges: vec![],
-                        caption: format!("{} {sum}", f.boxes[0].label),
-                        timings_ms: Default::default(),
-                        notes: vec![],
-                        model: None,
-                        session: None,
-                        seq: None,
-                    })
+                    Ok(Report { caption: format!("{} {sum}", f.boxes[0].label), ..Report::default() })
                 })
                 .collect()
         }

@@ -97,17 +97,7 @@ mod tests {
 
     impl FrameModel for Recorder {
         fn info(&self) -> ModelInfo {
-            ModelInfo {
-                name: "recorder".into(),
-                variant: "frame".into(),
-                node_classes: vec!["kidney".into(), "forceps".into(), "scissors".into()],
-                interactions: vec![],
-                vocab_size: 0,
-                weights_hash: String::new(),
-                caption_regions: 6,
-                precision: None,
-                device: None,
-            }
+            ModelInfo { node_classes: vec!["kidney".into(), "forceps".into(), "scissors".into()], ..crate::engine::tests::test_info("recorder") }
         }
         fn prepare(&self, frame: &mut FrameInput) -> Result<(), ModelError> {
             frame.prepared = Some(candle_core::Tensor::zeros(1, candle_core::DType::F32, &candle_core::Device::Cpu)?);
@@ -122,7 +112,7 @@ mod tests {
                     if Some(seen.len() - 1) == self.refuse {
                         return Err(ModelError::Other("no".into()));
                     }
-                    Ok(Report { nodes: vec![], edges: vec![], caption: String::new(), timings_ms: Default::default(), notes: vec![], model: None, session: None, seq: None })
+                    Ok(Report::default())
                 })
                 .collect()
         }

@@ -36,8 +36,8 @@ pub struct Edge {
     pub scores: Vec<f32>,
 }
 
-/// What the model says about one frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// What the model says about one frame. `Default` is the empty report: no boxes, no caption.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Report {
     pub nodes: Vec<Node>,
     pub edges: Vec<Edge>,

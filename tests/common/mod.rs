@@ -74,7 +74,7 @@ impl TestModel {
         caption.extend(std::iter::repeat_n('.', self.caption_pad));
         let mut timings_ms = std::collections::BTreeMap::new();
         timings_ms.insert("model".to_string(), self.delay.as_secs_f64() * 1e3);
-        Ok(Report { nodes, edges, caption, timings_ms, notes: vec![], model: None, session: None, seq: None })
+        Ok(Report { nodes, edges, caption, timings_ms, ..Report::default() })
     }
 }
 
