@@ -76,7 +76,8 @@ pub struct Args {
     /// After each frame, keep the compute workers busy-waiting up to this many ms for the next
     /// one instead of sleeping (as OpenMP's KMP_BLOCKTIME). Above the frame interval (e.g. 100
     /// at 15 fps) the cores stay awake while a stream is live: lower and steadier latency where
-    /// an idle core is halted or lent to another guest, for two busy cores. 0 (default): sleep.
+    /// an idle core is halted or lent to another guest, at the price of every compute core busy
+    /// meanwhile (docs/DEPLOY.md). 0 (default): sleep.
     #[arg(long, env = "SURGSCENE_SPIN_MS")]
     pub spin_ms: Option<u64>,
     #[arg(long, env = "SURGSCENE_MAX_CONNECTIONS")]
