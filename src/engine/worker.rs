@@ -64,10 +64,12 @@ pub(crate) fn run(model: Arc<dyn FrameModel>, queue: Arc<JobQueue>, stats: Arc<E
             let _ = reply.send(Outcome::Done { result: result.map(Box::new), timings, batch_size: n, frame });
         }
         drop(spent);
-        // Keep the pool's cores awake for the next frame (`EngineConfig::spin`), unless
-        // another worker's batch is on the pool.
+        // Keep the pool's cores awake for the next frame (`EngineConfig::spin`), unless work
+        // is already there: another worker's batch on the pool, or a frame waiting or being
+        // prepared (the preparer's resize shares its parts with free workers, and its frame
+        // reaches a worker in a moment anyway).
         if b.running.fetch_sub(1, Ordering::AcqRel) == 1 {
-            crate::model::kernels::threads::spin_workers(b.spin, || b.running.load(Ordering::Acquire) > 0);
+            crate::model::kernels::threads::spin_workers(b.spin, || b.running.load(Ordering::Acquire) > 0 || queue.len() > 0);
         }
     }
 }
