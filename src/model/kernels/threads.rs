@@ -208,9 +208,10 @@ pub fn in_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     }
 }
 
-/// `PAUSE`s between two yields of a spinning worker (≈ 12 µs on Sapphire Rapids). Measured
-/// with `bench server` (log entry 86): 16 cost 10 s of system time in 20 s; 4,096 let the
-/// decoder and the connection tasks wait for the core and widened the tail again.
+/// `PAUSE`s between two yields of a spinning worker: 4–6 µs on this Sapphire Rapids VM (a loop
+/// of them timed alone). Chosen with `bench server` (log entry 86): 16 cost 10 s of system time
+/// in 20 s; 4,096 let the decoder and the connection tasks wait for the core and widened the
+/// tail again.
 const SPIN_PAUSES_PER_YIELD: usize = 256;
 
 /// Bumped whenever work arrives (`stop_spinning`): spinning workers see it and return to the
