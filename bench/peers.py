@@ -14,7 +14,9 @@ preprocessing produced, saved by `surgscene bench model --save-io`) is run by:
   ov-bf16      OpenVINO CPU, INFERENCE_PRECISION_HINT=bf16 (AMX where present)
 
 on the same thread count, alternately: every round runs each engine for --iters iterations, the
-order rotating between rounds, so slow drifts of the shared machine's load hit all engines alike.
+order rotating between rounds, so slow drifts of the shared machine's load hit all engines alike
+(surgscene in a fresh `bench model` process each round; the setup run that saves the input is
+not timed).
 Outputs are checked against surgscene's (max abs difference, and relative to the largest |value|)
 so the timings are of the same computation. The frame variant's peers run the trunk; its features
 are then pooled with the reference RoIAlign for the check (RoIAlign is < 1 % of the work and
@@ -192,9 +194,10 @@ def main():
         weights = args.weights_crop if wkey == "crop" else args.weights_frame
         log(f"== {wl}: {title}")
         io_path = args.workdir / f"{wl}-io.safetensors"
-        # surgscene's first run saves the input/output for the peers; its timings are round 1's.
-        first, cmd = surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters, args.surgscene_warmup,
-                                   ["--no-peaks", "--samples", "--save-io", str(io_path)])
+        # surgscene's setup run saves the input/output for the peers. It is not timed: it runs
+        # before the peers are built and warmed up, outside the alternation (every round below
+        # runs surgscene afresh, as it runs each peer).
+        first, cmd = surgscene_run(args.surgscene, weights, flags, nbox, T, 1, 0, ["--no-peaks", "--save-io", str(io_path)])
         io = load_file(str(io_path))
         cfg, ext, cap, graph, words = load_native(weights)
         x = io["input"].to(torch.float32).contiguous()
@@ -244,12 +247,10 @@ def main():
                     req.infer({0: xn})
                     return req.get_output_tensor(0).data
                 runners[name] = run_ov
-        first_bf16 = None
         if "surgscene-bf16" in engines:
-            # surgscene's AMX bf16 path (`--dtype bf16`): its own first run saves its features.
+            # surgscene's AMX bf16 path (`--dtype bf16`): its own setup run saves its features.
             bf16_io = args.workdir / f"{wl}-io-bf16.safetensors"
-            first_bf16, _ = surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters, args.surgscene_warmup,
-                                          ["--no-peaks", "--samples", "--dtype", "bf16", "--save-io", str(bf16_io)])
+            surgscene_run(args.surgscene, weights, flags, nbox, T, 1, 0, ["--no-peaks", "--dtype", "bf16", "--save-io", str(bf16_io)])
             checks["surgscene-bf16"] = diff(feats_ref, load_file(str(bf16_io))["features"].numpy())
             log(f"  surgscene-bf16: max |diff| vs surgscene f32 {checks['surgscene-bf16']['max_abs']:.3g} "
                 f"({checks['surgscene-bf16']['max_rel_to_max']:.2e} of max)")
@@ -296,8 +297,8 @@ def main():
             order = engines[r % len(engines):] + engines[:r % len(engines)]
             for e in order:
                 if e == "surgscene":
-                    js = first if r == 0 else surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters,
-                                                            args.surgscene_warmup, ["--no-peaks", "--samples"])[0]
+                    js = surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters, args.surgscene_warmup,
+                                       ["--no-peaks", "--samples"])[0]
                     # The extractor alone, back to back, as every peer here is timed; inside the
                     # frame pipeline (heads in between) kept beside it.
                     samples["surgscene"] += js["samples"].get("extractor_alone", js["samples"]["extractor"])
@@ -305,9 +306,8 @@ def main():
                     samples["surgscene-heads"] += js["samples"]["heads"]
                     samples["surgscene-whole"] += js["samples"]["model_total"]
                 elif e == "surgscene-bf16":
-                    js = first_bf16 if r == 0 else surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters,
-                                                                 args.surgscene_warmup,
-                                                                 ["--no-peaks", "--samples", "--dtype", "bf16"])[0]
+                    js = surgscene_run(args.surgscene, weights, flags, nbox, T, args.iters, args.surgscene_warmup,
+                                       ["--no-peaks", "--samples", "--dtype", "bf16"])[0]
                     samples["surgscene-bf16"] += js["samples"].get("extractor_alone", js["samples"]["extractor"])
                     samples["surgscene-bf16-pipeline"] += js["samples"]["extractor"]
                 elif e in runners:
@@ -430,7 +430,7 @@ def render_md(o):
                 lines.append(f"| {wl} | {e} | {c['max_abs']:.3g} | {c['max_rel_to_max']:.2e} |")
             else:
                 lines.append(f"| {wl} | {e} | caption {'identical' if c['same_caption'] else 'DIFFERS'}: {c['caption_torch']!r} | |")
-    lines += ["", "surgscene commands (the first run of each workload; later rounds drop `--save-io`):", ""]
+    lines += ["", "surgscene's setup run of each workload (untimed; the timed runs of every round take `--iters`, `--warmup` and `--samples` instead of `--save-io`):", ""]
     lines += [f"- `{r['surgscene_command']}`" for r in o["workloads"].values()]
     return "\n".join(lines) + "\n"
 

@@ -136,6 +136,7 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
                     }
                     if with_res {
                         check_bf16_residual(&format!("case {i}"), &res, out_pad, |r| fast.forward_bf16_to(xb, Epilogue { residual: Some(r), relu }, out_pad, Bf16Outputs::Both).unwrap());
+                        check_onto_residual(&format!("case {i}"), &fast, xb, &res, relu, out_pad);
                     }
                     got
                 }
@@ -169,6 +170,19 @@ fn check_bf16_residual(name: &str, res: &Tensor, out_pad: usize, run: impl Fn(Re
     let (got, got16) = run(Residual::Bf16(&res16));
     assert!(got.unwrap().data == want.unwrap().data, "{name}: a bf16 residual adds other values than the same residual in f32");
     assert!(got16.unwrap().values() == want16.unwrap().values(), "{name}: bf16 residual: the rounded output differs");
+}
+
+/// The bf16 conv written over its residual's own map (`forward_bf16_onto`, the bf16 trunk's
+/// residual add) gives the bits of the same residual added into a fresh map, border and slack
+/// included: on row plans every row's last segment recomputes pixels of the one before, which
+/// must not get the residual twice.
+fn check_onto_residual(name: &str, conv: &ConvWeights, xb: &Bf16Map, res: &Tensor, relu: bool, out_pad: usize) {
+    let res16 = Bf16Map::from_f32(&PaddedNhwc::from_nchw(res, out_pad).unwrap());
+    let (_, want) = conv.forward_bf16_to(xb, Epilogue { residual: Some(Residual::Bf16(&res16)), relu }, out_pad, Bf16Outputs::Bf16).unwrap();
+    let want = want.unwrap();
+    let got = conv.forward_bf16_onto(xb, relu, Bf16Map::from_f32(&PaddedNhwc::from_nchw(res, out_pad).unwrap())).unwrap();
+    assert_eq!(got.geometry(), want.geometry(), "{name}: onto the residual: geometry");
+    assert!(got.values() == want.values(), "{name} (relu {relu}, out_pad {out_pad}): onto the residual differs from adding it into a new map");
 }
 
 #[test]
@@ -549,6 +563,11 @@ fn smoothed_bf16_unit_equals_conv_then_depthwise() {
         let (oh, ow) = conv.out_size(c.h, c.w).unwrap();
         let res = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cout, oh, ow]), 1).unwrap();
         check_bf16_residual(&name, &res.to_nchw(&cpu()).unwrap(), 1, |r| conv_smoothed::forward_bf16_smoothed(&conv, &dw, &xb, Epilogue { residual: Some(r), relu: true }, 1, Bf16Outputs::Both).unwrap());
+        // Written over the residual's own map (the bf16 trunk's add in place): the same bits.
+        let res16 = Bf16Map::from_f32(&res);
+        let (_, want16) = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &xb, Epilogue { residual: Some(Residual::Bf16(&res16)), relu: true }, 1, Bf16Outputs::Bf16).unwrap();
+        let got16 = conv_smoothed::forward_bf16_smoothed_onto(&conv, &dw, &xb, true, Bf16Map::from_f32(&res)).unwrap();
+        assert!(got16.values() == want16.unwrap().values(), "{name}: onto the residual differs from adding it into a new map");
         for ep in [Epilogue { residual: Some(Residual::F32(&res)), relu: true }, Epilogue::default()] {
             let y = conv.forward_bf16(&xb, Epilogue::default(), 1).unwrap();
             let (want, want16) = dw.forward_to(&y, ep, 1, Bf16Outputs::Both).unwrap();
@@ -568,6 +587,8 @@ fn smoothed_bf16_unit_equals_conv_then_depthwise() {
     let dw = DepthwiseWeights::from_kernel(&rand(&[32, 1, 3, 3]), &rand(&[32])).unwrap();
     let bad = PaddedNhwc::zeros(1, 7, 8, 32, 1);
     let e = conv_smoothed::forward_bf16_smoothed(&conv, &dw, &x, Epilogue { residual: Some(Residual::F32(&bad)), relu: false }, 1, Bf16Outputs::Both).err().expect("a residual mismatch").to_string();
+    assert!(e.contains("residual"), "{e}");
+    let e = conv_smoothed::forward_bf16_smoothed_onto(&conv, &dw, &x, false, Bf16Map::from_f32(&bad)).err().expect("a residual mismatch").to_string();
     assert!(e.contains("residual"), "{e}");
 }
 
@@ -620,6 +641,8 @@ fn bf16_needs_sixteen_channel_outputs_and_a_matching_map() {
     assert!(e.contains("border"), "{e}");
     let res = PaddedNhwc::zeros(1, 8, 9, 16, 1);
     let e = w.forward_bf16(&Bf16Map::from_f32(&x), Epilogue { residual: Some(Residual::F32(&res)), relu: false }, 1).unwrap_err().to_string();
+    assert!(e.contains("residual"), "{e}");
+    let e = w.forward_bf16_onto(&Bf16Map::from_f32(&x), false, Bf16Map::from_f32(&res)).err().expect("a residual mismatch").to_string();
     assert!(e.contains("residual"), "{e}");
 }
 

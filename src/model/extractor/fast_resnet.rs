@@ -57,6 +57,14 @@ impl FastUnit {
         }
     }
 
+    /// `act(unit(xb) + bias + acc)` written over `acc` (bf16 only): the residual add in place.
+    fn forward_onto(&self, xb: &Bf16Map, relu: bool, acc: Bf16Map) -> Result<Bf16Map> {
+        match &self.cbs {
+            None => self.conv.forward_bf16_onto(xb, relu, acc),
+            Some(dw) => conv_smoothed::forward_bf16_smoothed_onto(&self.conv, dw, xb, relu, acc),
+        }
+    }
+
     fn reads_bf16(&self) -> bool {
         self.conv.has_bf16()
     }
@@ -135,20 +143,23 @@ impl FastBlock {
     /// the forms of the output the next block (or the trunk's end) reads. Where conv2 computes
     /// in bf16 it adds the residual in bf16 too: the identity residual is then the bf16 map
     /// conv1 reads anyway, and no map between blocks is kept in f32 (half the bytes of the
-    /// memory-bound residual add; docs/PERFORMANCE.md, log entry 47).
-    fn forward(&self, x: &Act, want: Want) -> Result<Act> {
+    /// memory-bound residual add; docs/PERFORMANCE.md, log entry 47). Where conv2 is a plain
+    /// bf16 conv and only bf16 readers follow, it writes its sum over the residual's own map
+    /// (the block's input, or the shortcut's output), which nothing reads after it.
+    fn forward(&self, x: Act, want: Want) -> Result<Act> {
         let inner = Want { f32: !self.conv2.reads_bf16(), bf16: self.conv2.reads_bf16() };
-        let h = self.conv1.forward(x, Epilogue { residual: None, relu: true }, 1, inner)?;
+        let h = self.conv1.forward(&x, Epilogue { residual: None, relu: true }, 1, inner)?;
         let bf16_residual = self.adds_bf16_residual();
-        let s;
-        let residual = match &self.shortcut {
-            Some(sc) => {
-                s = sc.forward(x, Epilogue::default(), 1, Want { f32: !bf16_residual, bf16: bf16_residual })?;
-                s.residual(bf16_residual)?
-            }
-            None => x.residual(bf16_residual)?,
+        let mut residual = match &self.shortcut {
+            Some(sc) => sc.forward(&x, Epilogue::default(), 1, Want { f32: !bf16_residual, bf16: bf16_residual })?,
+            None => x,
         };
-        self.conv2.forward(&h, Epilogue { residual: Some(residual), relu: true }, 1, want)
+        let onto = bf16_residual && !want.f32 && h.bf16.is_some() && residual.bf16.is_some();
+        if onto {
+            let (hb, acc) = (h.bf16.as_ref().expect("checked above"), residual.bf16.take().expect("checked above"));
+            return Ok(Act { f32: None, bf16: Some(self.conv2.forward_onto(hb, true, acc)?) });
+        }
+        self.conv2.forward(&h, Epilogue { residual: Some(residual.residual(bf16_residual)?), relu: true }, 1, want)
     }
 
     /// The forms of its input this block reads: bf16 where conv1 or the shortcut computes in
@@ -311,8 +322,8 @@ impl FastResNet18 {
         };
         drop(x);
         for (i, b) in self.blocks.iter().enumerate() {
-            h = b.forward(&h, self.blocks.get(i + 1).map_or(output, FastBlock::input_wants))?;
-        }
+            h = b.forward(h, self.blocks.get(i + 1).map_or(output, FastBlock::input_wants))?;
+            }
         h.into_f32()
     }
 

@@ -31,10 +31,10 @@ use std::mem::MaybeUninit;
 use candle_core::{bail, Result};
 use rayon::prelude::*;
 
-use super::amx::{self, f32_to_bf16, TileConfig};
+use super::amx::{self, bf16_to_f32, f32_to_bf16, TileConfig};
 use super::buffers::BF16_MAPS;
 use super::conv::{ConvWeights, SendPtr};
-use super::epilogue::{Epilogue, ResidualRun};
+use super::epilogue::{Accumulate, Epilogue, Residual, ResidualRun};
 use super::segments::{channel_split, Segment, SegmentPlan};
 use super::nhwc::{fill_border, input_into_padded, PaddedNhwc, Unfilled};
 use super::simd::simd_fn;
@@ -154,6 +154,11 @@ impl Bf16Map {
     /// The rounded values in the f32 map's layout (border included), then the zero slack.
     pub fn values(&self) -> &[u16] {
         self.data.as_slice()
+    }
+
+    /// Where `values` start, for a kernel that writes the map in place.
+    pub(super) fn as_mut_ptr(&mut self) -> *mut u16 {
+        self.data.as_mut_slice().as_mut_ptr()
     }
 
     /// (batch, h, w, channels, border): the geometry of the f32 map it stands for.
@@ -308,7 +313,7 @@ impl ConvWeights {
         let dst = out.as_mut().map(|u| SendPtr(u.ptr()));
         let dst16 = rounded.as_mut().map(|u| SendPtr(u.ptr()));
         let plan = SegmentPlan::new(self, xb, (oh, ow, out_pad));
-        self.run_tiles(tiles, xb, ep, &plan, dst, dst16);
+        self.run_tiles(tiles, xb, ep, Accumulate::No, &plan, dst, dst16);
         // SAFETY: `run_tiles` wrote every interior value of both maps: the plan's segments cover
         // every output pixel (`SegmentPlan::new`), and every channel (`cout` is a multiple of 16,
         // which `enable_bf16` checked, and the tile pairs cover all 16-channel tiles).
@@ -327,14 +332,37 @@ impl ConvWeights {
         Ok((out, rounded))
     }
 
-    fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, plan: &SegmentPlan, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
+    /// `act(conv(x) + bias + acc)` written over `acc`, a bf16 map of the output's geometry,
+    /// which it returns: the bf16 trunk's residual add in place, as oneDNN's sum post-op does.
+    /// The same bits as [`forward_bf16_to`](Self::forward_bf16_to) with `acc` as a bf16
+    /// residual and a bf16 output, without a fresh map: where maps stream from L3 (layer 1 at
+    /// 1280×1024, 10.5 MB), writing a new map costs a read of every line before it is written.
+    pub fn forward_bf16_onto(&self, xb: &Bf16Map, relu: bool, mut acc: Bf16Map) -> Result<Bf16Map> {
+        let tiles = self.bf16_tiles()?;
+        let (batch, h, w, c, pad) = xb.geometry();
+        let out_pad = acc.pad;
+        let (oh, ow) = self.check_output(batch, h, w, c, pad, Epilogue { residual: Some(Residual::Bf16(&acc)), relu }, out_pad)?;
+        let plan = SegmentPlan::new(self, xb, (oh, ow, out_pad));
+        let dst16 = SendPtr(acc.as_mut_ptr());
+        // The residual is read from `dst16` itself, each value just before it is overwritten
+        // (`Accumulate::Onto`): no shared borrow of `acc` lives while the tiles write it.
+        self.run_tiles(tiles, xb, Epilogue { residual: None, relu }, Accumulate::Onto, &plan, None, Some(dst16));
+        if plan.flat {
+            // As in `forward_bf16_to`: junk on the side borders between rows.
+            fill_border(acc.data.as_mut_slice(), (batch, oh, ow, self.cout, out_pad), 0);
+        }
+        Ok(acc)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_tiles(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, onto: Accumulate, plan: &SegmentPlan, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
         let threads = rayon::current_num_threads().max(1);
         let n_tiles = self.cout / N_TILE;
         if let Some(ranges) = channel_split(n_tiles, tiles.bytes(), x.values().len() * 2, 4 * threads) {
             ranges.into_par_iter().for_each(|nts| {
                 // SAFETY: the tasks write disjoint output channels (`channel_split`) of every
                 // pixel; otherwise as below.
-                unsafe { self.run_segments(tiles, x, ep, plan.rows, &plan.segments, nts, dst, dst16) }
+                unsafe { self.run_segments(tiles, x, ep, onto, plan.rows, &plan.segments, nts, dst, dst16) }
             });
             return;
         }
@@ -342,7 +370,7 @@ impl ConvWeights {
             // SAFETY: the plan's tasks write disjoint pixels of both maps (`SegmentPlan::tasks`),
             // whose interiors `dst` / `dst16` point at; `tiles` was made by `enable_bf16`, which
             // checked AMX.
-            unsafe { self.run_segments(tiles, x, ep, plan.rows, segs, 0..n_tiles, dst, dst16) }
+            unsafe { self.run_segments(tiles, x, ep, onto, plan.rows, segs, 0..n_tiles, dst, dst16) }
         });
     }
 
@@ -372,7 +400,7 @@ impl ConvWeights {
         let window = SendPtr(scratch.as_mut_ptr().wrapping_offset(-base));
         // SAFETY: the caller's conditions, and every chosen segment writes inside `scratch`
         // (`rows_in_window` asserts it), which this call holds exclusively.
-        unsafe { self.run_segments(tiles, xb, ep, plan.rows, segs, 0..self.cout / N_TILE, Some(window), None) };
+        unsafe { self.run_segments(tiles, xb, ep, Accumulate::No, plan.rows, segs, 0..self.cout / N_TILE, Some(window), None) };
     }
 
     /// The bf16 weight tiles, or an error naming what is missing.
@@ -388,9 +416,12 @@ impl ConvWeights {
     /// AMX is available (`tiles` came from `enable_bf16`); `x` is the map the segments were
     /// planned for; `nts` lies within the conv's tiles; every output offset of every segment
     /// (`o .. o + (rows - 1)·cout + cout`) lies inside the memory `dst` / `dst16` address, and
-    /// no other thread writes those pixels' channels of `nts` now.
+    /// no other thread writes those pixels' channels of `nts` now. With `Accumulate::Onto`,
+    /// `dst16` is given, `dst` and `ep.residual` are not, and the values `dst16` addresses are
+    /// initialised.
     #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn run_segments(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, m_rows: usize, segs: &[Segment], nts: std::ops::Range<usize>, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
+    pub(super) unsafe fn run_segments(&self, tiles: &Bf16Tiles, x: &Bf16Map, ep: Epilogue, onto: Accumulate, m_rows: usize, segs: &[Segment], nts: std::ops::Range<usize>, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
+        debug_assert!(onto == Accumulate::No || (dst.is_none() && dst16.is_some() && ep.residual.is_none()));
         let (cout, s, k) = (self.cout, self.stride, self.k);
         let k_tiles = tiles.k_tiles(k);
         let chunks = tiles.chunks;
@@ -423,7 +454,9 @@ impl ConvWeights {
         // the maps.
         let finish = |nt: usize, pair: &[Segment], acc: &AccTiles| {
             let two_n = nt + 1 < nts.end;
-            for (si, &Segment { o, .. }) in pair.iter().enumerate() {
+            for (si, &Segment { o, redone, .. }) in pair.iter().enumerate() {
+                // Onto the output, pixels the segment before wrote already hold their sum.
+                let first = if onto == Accumulate::Onto { redone } else { 0 };
                 for q in 0..if two_n { 2 } else { 1 } {
                     let n0 = (nt + q) * N_TILE;
                     let len = (m_rows - 1) * cout + N_TILE;
@@ -433,7 +466,7 @@ impl ConvWeights {
                     let d16 = dst16.map(|p| unsafe { std::slice::from_raw_parts_mut(p.at(o + n0).cast::<MaybeUninit<u16>>(), len) });
                     let res = ep.residual.map(|r| r.run(o + n0, len));
                     let t = si * 2 + q;
-                    store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, ep.relu, m_rows);
+                    store_tile(d, d16, cout, &acc.0[t * M_TILE * N_TILE..(t + 1) * M_TILE * N_TILE], bias.map(|b| &b[n0..n0 + N_TILE]), res, onto, ep.relu, first..m_rows);
                 }
             }
         };
@@ -524,17 +557,18 @@ fn strip_tasks_for(batch: usize, rows: usize, min_rows: usize, threads: usize) -
 }
 
 simd_fn! {
-    /// One accumulator tile into the output: row `i` (pixel `i` of the segment) is
-    /// `act(acc + bias + res)`, written to `dst[i·stride..][..16]` and rounded to `dst16` at
-    /// the same place (each where given; the maps' interiors are not initialised before).
+    /// One accumulator tile into the output: row `i` (pixel `i` of the segment, for `i` in
+    /// `rows`) is `act(acc + bias + res)`, written to `dst[i·stride..][..16]` and rounded to
+    /// `dst16` at the same place (each where given; the maps' interiors are not initialised
+    /// before). With `Accumulate::Onto` the residual is the bf16 value `dst16` holds there.
     #[allow(clippy::too_many_arguments)]
-    fn store_tile(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, stride: usize, acc: &[f32], bias: Option<&[f32]>, res: Option<ResidualRun>, relu: bool, rows: usize) {
+    fn store_tile(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, stride: usize, acc: &[f32], bias: Option<&[f32]>, res: Option<ResidualRun>, onto: Accumulate, relu: bool, rows: std::ops::Range<usize>) {
         // Rows as fixed-size arrays: each step below is one vector operation with the row in a
         // register. Over slices of run-time length the bias went through a 4-wide loop and the
         // row through the stack between steps (log entry 45).
         let (mut dst, mut dst16) = (dst, dst16);
         let bias: Option<&[f32; N_TILE]> = bias.map(|b| b[..N_TILE].try_into().expect("16 biases"));
-        for i in 0..rows {
+        for i in rows {
             let mut v: [f32; N_TILE] = acc[i * N_TILE..][..N_TILE].try_into().expect("16 accumulators");
             if let Some(b) = bias {
                 for k in 0..N_TILE {
@@ -545,6 +579,13 @@ simd_fn! {
                 let r: [f32; N_TILE] = r.load(i * stride);
                 for k in 0..N_TILE {
                     v[k] += r[k];
+                }
+            }
+            if onto == Accumulate::Onto {
+                let d16: &[MaybeUninit<u16>; N_TILE] = (&dst16.as_deref().expect("onto a bf16 map")[i * stride..][..N_TILE]).try_into().expect("16 values");
+                for k in 0..N_TILE {
+                    // SAFETY: onto an initialised map (`run_segments`' contract).
+                    v[k] += bf16_to_f32(unsafe { d16[k].assume_init() });
                 }
             }
             if relu {

@@ -23,7 +23,7 @@ use super::conv_bf16::{strip_tasks, zero_window_padding, Bf16Map, Bf16Outputs};
 use super::nhwc::PaddedNhwc;
 use super::segments::{BandRows, SegmentPlan};
 use super::depthwise::DepthwiseWeights;
-use super::epilogue::Epilogue;
+use super::epilogue::{Accumulate, Epilogue};
 
 /// Scratch per task: the band's conv rows, kept well inside a core's 2 MB L2 beside the input
 /// rows and weights the conv streams.
@@ -54,14 +54,35 @@ const MIN_STRIP_ROWS: usize = 16;
 /// maps `outputs` names; the same values as `conv.forward_bf16` (no bias, no epilogue, border 1)
 /// followed by `dw.forward_to`.
 pub fn forward_bf16_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf16Map, ep: Epilogue, out_pad: usize, outputs: Bf16Outputs) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+    bf16_bands(conv, dw, xb, ep, out_pad, Dest::New(outputs))
+}
+
+/// [`forward_bf16_smoothed`] with `acc` as the residual and the output written over it (a
+/// bf16 map of the output's geometry), which it returns: the same bits as a bf16 output with
+/// `acc` as a bf16 residual, without a fresh map (`ConvWeights::forward_bf16_onto` says why).
+pub fn forward_bf16_smoothed_onto(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf16Map, relu: bool, mut acc: Bf16Map) -> Result<Bf16Map> {
+    let out_pad = acc.geometry().4;
+    bf16_bands(conv, dw, xb, Epilogue { residual: None, relu }, out_pad, Dest::Onto(&mut acc))?;
+    Ok(acc)
+}
+
+/// The bands with the AMX conv's rows.
+fn bf16_bands(conv: &ConvWeights, dw: &DepthwiseWeights, xb: &Bf16Map, ep: Epilogue, out_pad: usize, dest: Dest<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
     let tiles = conv.bf16_tiles()?;
     let (batch, h, w, c, pad) = xb.geometry();
     let (oh, ow) = conv.check_output(batch, h, w, c, pad, Epilogue::default(), 1)?;
     let plan = SegmentPlan::new(conv, xb, (oh, ow, 1));
-    banded(conv, dw, (batch, oh, ow), ep, out_pad, outputs, conv.weight_count() * 2, &|b, rows, top, scratch| {
+    banded(conv, dw, (batch, oh, ow), ep, out_pad, dest, conv.weight_count() * 2, &|b, rows, top, scratch| {
         // SAFETY: `tiles` are this conv's and `plan` was made for it and `xb`.
         unsafe { conv.run_rows_into(tiles, xb, Epilogue::default(), &plan, b, rows, (oh, ow), top, scratch) }
     })
+}
+
+/// Where a banded pass writes: new maps (the forms named), or over a bf16 map that is also
+/// the residual.
+enum Dest<'a> {
+    New(Bf16Outputs),
+    Onto(&'a mut Bf16Map),
 }
 
 /// Whether [`forward_smoothed`] beats the two passes for `conv` on `x`: only where the conv's
@@ -83,25 +104,27 @@ pub fn forward_smoothed(conv: &ConvWeights, dw: &DepthwiseWeights, x: &PaddedNhw
     let panels = conv.direct_panels()?;
     let (oh, ow) = conv.check_output(x.batch, x.h, x.w, x.c, x.pad, Epilogue::default(), 1)?;
     let plan = conv.direct_plan(x, (oh, ow, 1));
-    banded(conv, dw, (x.batch, oh, ow), ep, out_pad, outputs, conv.weight_count() * 4, &|b, rows, top, scratch| {
+    banded(conv, dw, (x.batch, oh, ow), ep, out_pad, Dest::New(outputs), conv.weight_count() * 4, &|b, rows, top, scratch| {
         // SAFETY: `panels` are this conv's and `plan` was made for it and `x`.
         unsafe { conv.direct_rows_into(panels, x, false, &plan, b, rows, (oh, ow), top, scratch) }
     })
 }
 
 /// The bands of both precisions: the conv's rows from `conv_rows`, the depthwise and the
-/// epilogue on them, into the maps `outputs` names. `weight_bytes`: the conv's weights as its
-/// kernel reads them (bf16 or f32).
+/// epilogue on them, into `dest` (new maps are returned). `weight_bytes`: the conv's weights as
+/// its kernel reads them (bf16 or f32).
 #[allow(clippy::too_many_arguments)]
-fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, usize, usize), ep: Epilogue, out_pad: usize, outputs: Bf16Outputs, weight_bytes: usize, conv_rows: &BandRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
+fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, usize, usize), ep: Epilogue, out_pad: usize, dest: Dest<'_>, weight_bytes: usize, conv_rows: &BandRows<'_>) -> Result<(Option<PaddedNhwc>, Option<Bf16Map>)> {
     let cout = conv.cout;
     if dw.c != cout {
         bail!("smoothed conv: the depthwise kernel has {} channels, the conv {cout}", dw.c);
     }
-    if let Some(r) = ep.residual {
-        if r.geometry() != (batch, oh, ow, cout, out_pad) {
-            bail!("smoothed conv: residual geometry differs from the output's");
-        }
+    let residual = match &dest {
+        Dest::New(_) => ep.residual.map(|r| r.geometry()),
+        Dest::Onto(acc) => Some(acc.geometry()),
+    };
+    if residual.is_some_and(|g| g != (batch, oh, ow, cout, out_pad)) {
+        bail!("smoothed conv: residual geometry differs from the output's");
     }
     // The conv's (unsmoothed) map as the two-pass path lays it out: border 1. Its segments'
     // output offsets are in that layout; the scratch holds a window of its rows.
@@ -114,10 +137,15 @@ fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, us
     let band = (scratch_bytes / (row_len * 4)).saturating_sub(2 + 2 * margin).clamp(1, oh);
     let scratch_rows = band + 2 + 2 * margin;
 
-    let mut out = outputs.f32().then(|| PaddedNhwc::unfilled(batch, oh, ow, cout, out_pad));
-    let mut out16 = outputs.bf16().then(|| Bf16Map::unfilled(batch, oh, ow, cout, out_pad));
+    let (outputs, onto) = match dest {
+        Dest::New(outputs) => (Some(outputs), None),
+        Dest::Onto(acc) => (None, Some(SendPtr(acc.as_mut_ptr()))),
+    };
+    let mut out = outputs.filter(|o| o.f32()).map(|_| PaddedNhwc::unfilled(batch, oh, ow, cout, out_pad));
+    let mut out16 = outputs.filter(|o| o.bf16()).map(|_| Bf16Map::unfilled(batch, oh, ow, cout, out_pad));
     let dst = out.as_mut().map(|u| SendPtr(u.ptr()));
-    let dst16 = out16.as_mut().map(|u| SendPtr(u.ptr()));
+    let dst16 = onto.or_else(|| out16.as_mut().map(|u| SendPtr(u.ptr())));
+    let accumulate = if onto.is_some() { Accumulate::Onto } else { Accumulate::No };
     let (ohp, owp) = (oh + 2 * out_pad, ow + 2 * out_pad);
 
     strip_tasks(batch, oh, MIN_STRIP_ROWS).into_par_iter().for_each(|(b, s0, s1)| {
@@ -140,7 +168,7 @@ fn banded(conv: &ConvWeights, dw: &DepthwiseWeights, (batch, oh, ow): (usize, us
                     let o = ((b * ohp + y + out_pad) * owp + out_pad) * cout;
                     // SAFETY: output row (b, y) is this task's alone (strips do not overlap) and
                     // inside both maps.
-                    unsafe { dw.write_row(scratch, src, ep, ow, o, dst, dst16) };
+                    unsafe { dw.write_row(scratch, src, ep, accumulate, ow, o, dst, dst16) };
                 }
                 // Roll the window's last two rows (padded y1, y1 + 1) to the top for the next band.
                 let from = (margin + y1 - y0) * row_len;

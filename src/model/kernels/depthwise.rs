@@ -10,7 +10,7 @@ use std::mem::MaybeUninit;
 use super::amx::{bf16_to_f32, f32_to_bf16};
 use super::conv::SendPtr;
 use super::conv_bf16::{Bf16Map, Bf16Outputs};
-use super::epilogue::{Epilogue, ResidualRun};
+use super::epilogue::{Accumulate, Epilogue, ResidualRun};
 use super::nhwc::PaddedNhwc;
 use super::simd::simd_fn;
 
@@ -72,7 +72,7 @@ impl DepthwiseWeights {
             let o = ((b * ohp + oy + out_pad) * owp + out_pad) * c;
             // SAFETY: the interior of output row (b, oy), in both maps (same layout), is this
             // task's alone and lies inside them.
-            unsafe { self.write_row(&x.data, src, ep, w, o, dst, dst16) };
+            unsafe { self.write_row(&x.data, src, ep, Accumulate::No, w, o, dst, dst16) };
         });
         // SAFETY: every interior row was written above.
         let out = out.map(|u| unsafe { PaddedNhwc::assume_filled(u, batch, h, w, c, out_pad) });
@@ -87,15 +87,16 @@ impl DepthwiseWeights {
     ///
     /// # Safety
     /// The `w · c` values from `o` are inside the memory `dst` / `dst16` address, and no other
-    /// thread touches them now.
+    /// thread touches them now. With `Accumulate::Onto` (the residual is what `dst16` holds)
+    /// `ep.residual` is None and those values are initialised.
     #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn write_row(&self, x: &[f32], src: [usize; 3], ep: Epilogue, w: usize, o: usize, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
+    pub(super) unsafe fn write_row(&self, x: &[f32], src: [usize; 3], ep: Epilogue, onto: Accumulate, w: usize, o: usize, dst: Option<SendPtr>, dst16: Option<SendPtr<u16>>) {
         let c = self.c;
         let res = ep.residual.map(|r| r.run(o, w * c));
         // SAFETY: in bounds and this call's alone (the contract).
         let row = dst.map(|d| unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<f32>>(), w * c) });
         let row16 = dst16.map(|d| unsafe { std::slice::from_raw_parts_mut(d.at(o).cast::<MaybeUninit<u16>>(), w * c) });
-        depthwise_row(row, row16, x, src, &self.taps, &self.bias, res, ep.relu, c);
+        depthwise_row(row, row16, x, src, &self.taps, &self.bias, res, onto, ep.relu, c);
     }
 }
 
@@ -107,20 +108,27 @@ simd_fn! {
     /// and stalled on the residual, `perf`, log entry 28). Per value `bias (+ residual)`, then
     /// the nine taps fused multiply-added row by row, then ReLU: the order of the f32 reference.
     #[allow(clippy::too_many_arguments)]
-    fn depthwise_row(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, x: &[f32], src: [usize; 3], taps: &[f32], bias: &[f32], res: Option<ResidualRun>, relu: bool, c: usize) {
+    fn depthwise_row(dst: Option<&mut [MaybeUninit<f32>]>, dst16: Option<&mut [MaybeUninit<u16>]>, x: &[f32], src: [usize; 3], taps: &[f32], bias: &[f32], res: Option<ResidualRun>, onto: Accumulate, relu: bool, c: usize) {
         let w = dst.as_ref().map_or_else(|| dst16.as_ref().map_or(0, |d| d.len()), |d| d.len()) / c;
         // Every read and write below is in bounds: checked here once per row, so the loops
         // index without checks.
         assert!(src.iter().all(|&s| s + (w + 2) * c <= x.len()), "depthwise: input rows too short");
         assert!(taps.len() >= 9 * c && bias.len() >= c && res.is_none_or(|r| r.len() >= w * c));
         assert!(dst.as_ref().is_none_or(|d| d.len() >= w * c) && dst16.as_ref().is_none_or(|d| d.len() >= w * c));
+        assert!(onto == Accumulate::No || (res.is_none() && dst16.is_some()), "depthwise: onto a bf16 output, with no other residual");
+        let dst16 = dst16.map(|d| d.as_mut_ptr().cast::<u16>());
         let k = Kernel {
             x: src.map(|s| x[s..].as_ptr()),
             taps: taps.as_ptr(),
             bias: bias.as_ptr(),
-            res: res.map(ResidualPtr::new),
+            // Onto the output: each pixel's residual is read before that pixel is stored
+            // (`Kernel::run4`, `Kernel::run`), through the pointer that stores it.
+            res: match onto {
+                Accumulate::No => res.map(ResidualPtr::new),
+                Accumulate::Onto => dst16.map(|d| ResidualPtr::Bf16(d.cast_const())),
+            },
             dst: dst.map(|d| d.as_mut_ptr().cast::<f32>()),
-            dst16: dst16.map(|d| d.as_mut_ptr().cast::<u16>()),
+            dst16,
             relu,
             c,
         };

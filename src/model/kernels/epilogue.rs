@@ -53,6 +53,15 @@ impl<'a> Residual<'a> {
     }
 }
 
+/// Whether a kernel adds its output onto the bf16 map it writes, which is then the residual
+/// (`ConvWeights::forward_bf16_onto`, `conv_smoothed::forward_bf16_smoothed_onto`): each value
+/// is read just before it is overwritten, through the pointer that writes it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Accumulate {
+    No,
+    Onto,
+}
+
 /// A run of residual values (`Residual::run`).
 #[derive(Clone, Copy)]
 pub(super) enum ResidualRun<'a> {

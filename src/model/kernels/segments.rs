@@ -29,9 +29,18 @@ pub(super) fn channel_split(n_tiles: usize, weight_bytes: usize, input_bytes: us
 pub(super) struct Segment {
     pub(super) a: usize,
     pub(super) o: usize,
-    /// Moved back to end at its run's end, so it recomputes some pixels of the segment before
-    /// it: the two must be written by the same task.
-    tied: bool,
+    /// Pixels at its start that the segment before it computes too: the last segment of a run
+    /// is moved back to end at the run's end. The two must be written by the same task, and a
+    /// conv that adds its output onto the map it writes stores only the pixels after these
+    /// (`ConvWeights::forward_bf16_onto`), or it would add the residual twice.
+    pub(super) redone: usize,
+}
+
+impl Segment {
+    /// Whether it shares pixels with the segment before it.
+    fn tied(&self) -> bool {
+        self.redone > 0
+    }
 }
 
 /// How a conv's output pixels are cut into units: segments of at most `max_rows` pixels (16
@@ -74,7 +83,7 @@ impl SegmentPlan {
             for i in 0..n {
                 let q = (first + i * rows).min(first + len - rows);
                 let (a, o) = at(q);
-                segments.push(Segment { a, o, tied: i > 0 && q < first + i * rows });
+                segments.push(Segment { a, o, redone: first + i * rows - q });
             }
         };
         let flat = Self::is_flat(conv, wp, pad, (ow, op));
@@ -145,7 +154,7 @@ impl SegmentPlan {
         let mut rest = &self.segments[..];
         while !rest.is_empty() {
             let mut take = per.min(rest.len());
-            while take < rest.len() && rest[take].tied {
+            while take < rest.len() && rest[take].tied() {
                 take += 1;
             }
             let (task, tail) = rest.split_at(take);
@@ -200,11 +209,18 @@ mod tests {
             assert_eq!(plan.flat, stride == 1 && in_pad == out_pad, "{batch}×{h}×{w} stride {stride}");
             let (ohp, owp) = (oh + 2 * out_pad, ow + 2 * out_pad);
             let mut covered = vec![false; batch * ohp * owp];
+            // Past each segment's redone pixels every position is written once (what an
+            // accumulating conv relies on).
+            let mut written_once = vec![0u8; batch * ohp * owp];
             for sgm in &plan.segments {
                 for i in 0..plan.rows {
                     covered[sgm.o / 16 + i] = true;
                 }
+                for i in sgm.redone..plan.rows {
+                    written_once[sgm.o / 16 + i] += 1;
+                }
             }
+            assert!(written_once.iter().zip(&covered).all(|(&n, &c)| n == u8::from(c)), "{batch}×{h}×{w} stride {stride}: a pixel past the redone ones is written twice, or a covered one never");
             for b in 0..batch {
                 for y in 0..oh {
                     for xx in 0..ow {
@@ -215,7 +231,7 @@ mod tests {
             for n in [1, 2, 3, 8] {
                 let tasks = plan.tasks(n);
                 assert_eq!(tasks.iter().map(|t| t.len()).sum::<usize>(), plan.segments.len());
-                assert!(tasks.iter().all(|t| !t[0].tied), "a task starts with a tied segment ({h}×{w}, {n} tasks)");
+                assert!(tasks.iter().all(|t| !t[0].tied()), "a task starts with a tied segment ({h}×{w}, {n} tasks)");
             }
         }
     }
