@@ -323,7 +323,7 @@ impl FastResNet18 {
         drop(x);
         for (i, b) in self.blocks.iter().enumerate() {
             h = b.forward(h, self.blocks.get(i + 1).map_or(output, FastBlock::input_wants))?;
-            }
+        }
         h.into_f32()
     }
 
