@@ -278,8 +278,9 @@ impl FastResNet18 {
     /// reads it in f32 (`Act`).
     pub fn trunk(&self, x: &Tensor) -> Result<PaddedNhwc> {
         // Every conv, pool and border pass is a parallel loop: from a worker (`in_pool`) they
-        // do not each put the calling thread to sleep.
-        crate::model::kernels::in_pool(|| self.trunk_here(x))
+        // do not each put the calling thread to sleep, and with the other workers kept awake
+        // (`keep_pool_awake`) they do not each wake a sleeping one.
+        crate::model::kernels::in_pool(|| crate::model::kernels::threads::keep_pool_awake(|| self.trunk_here(x)))
     }
 
     fn trunk_here(&self, x: &Tensor) -> Result<PaddedNhwc> {

@@ -208,6 +208,71 @@ pub fn in_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     }
 }
 
+/// Idle polls of a `keep_pool_awake` helper before it yields its core between polls: long
+/// enough to bridge the serial steps between two parallel loops of a trunk (a map taken from
+/// the pool, a border filled: microseconds), short enough (tens of µs) that a thread of the
+/// process with other work (the preparer's JPEG decode) gets the core soon when the pass has
+/// no more loops for it.
+const AWAKE_POLLS_BEFORE_YIELD: u32 = 4096;
+
+/// Run `f` on this worker with every other worker of the pool kept awake until it returns:
+/// they poll for the jobs of its parallel loops (`rayon::yield_now`, which runs any job it
+/// finds) instead of going to sleep between them. Outside the pool, or with one thread, just
+/// `f()`.
+///
+/// Why (docs/PERFORMANCE.md, log entry 88): a worker that finds no job sleeps on a futex
+/// within microseconds, and the trunk's two dozen parallel loops (one per conv, pool and border
+/// pass) with serial steps between them then paid a wake-up each: about 26 context switches per
+/// 640×512 bf16 trunk (`perf stat`), ≈ 20 µs each on this VM. Kept awake, the extractor's
+/// median fell 3–7 % (one crop, 640×512, 1280×1024; six crops unchanged), interleaved in one
+/// process. It is what OpenMP's spin between parallel regions does in the peers' runtimes.
+pub fn keep_pool_awake<T>(f: impl FnOnce() -> T) -> T {
+    let Some(me) = rayon::current_thread_index() else { return f() };
+    if rayon::current_num_threads() < 2 {
+        return f();
+    }
+    /// Sets the flag when `f` returns or unwinds: the helpers always leave.
+    struct Done(Arc<AtomicBool>);
+    impl Drop for Done {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Release);
+        }
+    }
+    let done = Done(Arc::new(AtomicBool::new(false)));
+    let flag = Arc::clone(&done.0);
+    rayon::spawn_broadcast(move |ctx| {
+        // This worker runs `f`; it may pick its own copy of the job up while it waits inside
+        // one of `f`'s loops, and must not get stuck in it.
+        if ctx.index() == me {
+            return;
+        }
+        AWAKE_HELPERS.fetch_add(1, Ordering::AcqRel);
+        let mut idle = 0u32;
+        while !flag.load(Ordering::Acquire) {
+            if rayon::yield_now() == Some(rayon::Yield::Executed) {
+                idle = 0;
+            } else if idle < AWAKE_POLLS_BEFORE_YIELD {
+                idle += 1;
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
+        AWAKE_HELPERS.fetch_sub(1, Ordering::AcqRel);
+    });
+    let out = f();
+    drop(done);
+    out
+}
+
+/// Workers in a `keep_pool_awake` helper loop now.
+static AWAKE_HELPERS: AtomicUsize = AtomicUsize::new(0);
+
+/// Workers kept awake by a `keep_pool_awake` pass now (0: none; they leave when it returns).
+pub fn awake_helpers() -> usize {
+    AWAKE_HELPERS.load(Ordering::Acquire)
+}
+
 /// `PAUSE`s between two yields of a spinning worker: 4–6 µs on this Sapphire Rapids VM (a loop
 /// of them timed alone). Chosen with `bench server` (log entry 86): 16 cost 10 s of system time
 /// in 20 s; 4,096 let the decoder and the connection tasks wait for the core and widened the
@@ -317,6 +382,36 @@ mod spin_tests {
         assert_eq!(hits.load(Ordering::Relaxed), 8);
         wait_for_no_spin();
         assert!(t.elapsed() < Duration::from_secs(15), "the 20 s spins held the pool: {:?}", t.elapsed());
+    }
+
+    /// Inside a `keep_pool_awake` pass every other worker polls for its jobs (also while the
+    /// pass waits inside a join, and in the serial steps between loops); when it returns, or
+    /// panics, they leave.
+    #[test]
+    fn the_pool_stays_awake_through_a_pass_and_leaves_after_it() {
+        let _one = SPIN_TESTS.lock().unwrap_or_else(|p| p.into_inner());
+        let threads = rayon::current_num_threads();
+        let until = |what: &str, ok: &dyn Fn() -> bool| {
+            let t = Instant::now();
+            while !ok() {
+                assert!(t.elapsed() < Duration::from_secs(10), "{what}: {} awake helpers, {threads} threads", awake_helpers());
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        };
+        let sum = in_pool(|| {
+            keep_pool_awake(|| {
+                if threads > 1 {
+                    until("the other workers did not join the pass", &|| awake_helpers() >= threads - 1);
+                }
+                let (a, b) = rayon::join(|| (0..1000u64).into_par_iter().sum::<u64>(), || 7u64);
+                a + b
+            })
+        });
+        assert_eq!(sum, 999 * 500 + 7);
+        until("a helper outlived its pass", &|| awake_helpers() == 0);
+        let r = std::panic::catch_unwind(|| in_pool(|| keep_pool_awake(|| panic!("a pass that fails"))));
+        assert!(r.is_err());
+        until("a helper outlived a pass that panicked", &|| awake_helpers() == 0);
     }
 
     #[test]
