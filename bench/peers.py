@@ -134,10 +134,25 @@ def timed(fn, iters):
     return out
 
 
-def matmul_rates(threads, n=4096, reps=3):
+def cpu_has_bf16():
+    """Whether the CPU does bf16 arithmetic (AMX-BF16 or AVX512-BF16). Without it the bf16
+    engines are not worth timing: OpenVINO ignores its bf16 hint and runs f32, surgscene's
+    `--dtype bf16` falls back to f32, and a 4096³ bf16 matmul through PyTorch emulates bf16 for
+    many minutes (seen on an AVX2-only AMD EPYC, 2026-12-24)."""
+    try:
+        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return True
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def matmul_rates(threads, bf16, n=4096, reps=3):
     torch.set_num_threads(threads)
     res = {}
     for name, dt in (("torch_matmul_f32", torch.float32), ("torch_matmul_bf16", torch.bfloat16)):
+        if dt == torch.bfloat16 and not bf16:
+            res[name] = None
+            continue
         a = torch.randn(n, n).to(dt)
         b = torch.randn(n, n).to(dt)
         a @ b
@@ -163,7 +178,8 @@ def main():
     ap.add_argument("--surgscene-warmup", type=int, default=3,
                     help="untimed iterations inside each surgscene run (0 counts its first, cold iteration)")
     ap.add_argument("--workloads", default="crop1,crop6,frame640,frame1280")
-    ap.add_argument("--engines", default=",".join(ENGINES))
+    ap.add_argument("--engines", default=None,
+                    help=f"comma-separated, of {','.join(ENGINES)} (default: all; the bf16 ones only where the CPU has bf16 arithmetic)")
     ap.add_argument("--out-md", type=Path)
     ap.add_argument("--out-json", type=Path)
     args = ap.parse_args()
@@ -172,7 +188,14 @@ def main():
     torch.set_num_threads(T)
     torch.set_num_interop_threads(1)
     args.workdir.mkdir(parents=True, exist_ok=True)
-    engines = [e for e in args.engines.split(",") if e]
+    bf16_hw = cpu_has_bf16()
+    if args.engines is None:
+        engines = [e for e in ENGINES if bf16_hw or "bf16" not in e]
+    else:
+        engines = [e for e in args.engines.split(",") if e]
+    if not bf16_hw:
+        log("this CPU has no bf16 arithmetic (no AMX-BF16, no AVX512-BF16): bf16 engines "
+            + ("left out" if args.engines is None else "timed as asked, but they run f32 or emulate bf16"))
     import onnxruntime as ort
     import openvino as ov
 
@@ -185,7 +208,7 @@ def main():
     log("peaks ...")
     peak_json, _ = surgscene_run(args.surgscene, args.weights_frame, ["--size", "64x64", "--frame", "64x64"], 1, T, 1, 0)
     peaks = {k: peak_json["peaks"][k]["gflops"] for k in ("fp32_fma", "fp32_matmul_candle", "amx_bf16")}
-    peaks.update(matmul_rates(T))
+    peaks.update(matmul_rates(T, bf16_hw))
     log("  " + ", ".join(f"{k} {v:.0f}" if v else f"{k} n/a" for k, v in peaks.items()))
 
     results = {}
@@ -334,7 +357,7 @@ def write(args, T, peak_json, versions, peaks, load_before, results):
     out = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "cpu": peak_json["cpu"], "threads": T,
            "rounds": args.rounds, "iters": args.iters, "surgscene_warmup": args.surgscene_warmup, "versions": versions,
            "surgscene_version": peak_json["surgscene_version"], "peaks_gflops": peaks, "loadavg_before": load_before,
-           "loadavg_after": os.getloadavg(), "workloads": results}
+           "loadavg_after": os.getloadavg(), "bf16_hardware": cpu_has_bf16(), "workloads": results}
     md = render_md(out)
     if args.out_md:
         args.out_md.write_text(md)
@@ -361,6 +384,11 @@ def render_md(o):
         "Peaks measured in the same run (GFLOP/s): "
         + ", ".join(f"{k} {fmt(val)}" if val else f"{k} not measured" for k, val in p.items()) + ".",
         "",
+    ]
+    if not o.get("bf16_hardware", True):
+        lines += ["This CPU has no bf16 arithmetic (no AMX-BF16, no AVX512-BF16): the bf16 columns are empty "
+                  "(OpenVINO would ignore its bf16 hint and run f32; surgscene's `--dtype bf16` falls back to f32).", ""]
+    lines += [
         "## Extractor (same weights, same input tensor)",
         "",
         "| workload | GFLOP | surgscene f32 | surgscene bf16 | PyTorch eager | ORT f32 | OpenVINO f32 | OpenVINO bf16 | surgscene f32 / best f32 peer | surgscene bf16 / OV bf16 | surgscene f32 effective GFLOP/s (% FMA peak) | surgscene bf16 GFLOP/s (% AMX peak) |",

@@ -216,9 +216,10 @@ fn conv_matches_candle_conv2d_with_fused_epilogue() {
 
 /// F(2×2, 3×3) (`conv_winograd`) against candle's conv2d and against the direct kernel on the
 /// same operands, every epilogue: within 1e-5 of the largest value of the direct kernel's
-/// output (only the order of the sums differs), 1e-4 of candle's. Blocks of 14 tiles that end
-/// mid-image and past the last tile, batches, 16 to 512 input channels, ranges of one pair of
-/// output tiles (256 channels of 512 inputs); odd maps stay on the direct kernel.
+/// output (only the order of the sums differs), 1e-4 of candle's. Blocks of 14 tiles (12 with
+/// AVX2) that end mid-image and past the last tile, batches, 16 to 512 input channels (from 128
+/// with AVX2, `conv_winograd::chosen_for`), ranges of one pair of output tiles (256 channels of
+/// 512 inputs); odd maps stay on the direct kernel.
 #[test]
 fn winograd_conv_matches_the_direct_kernel_and_candle() {
     let cases = [
@@ -227,6 +228,8 @@ fn winograd_conv_matches_the_direct_kernel_and_candle() {
         Case { batch: 3, cin: 32, cout: 96, h: 8, w: 6, k: 3, stride: 1, pad: 1 },
         Case { batch: 1, cin: 128, cout: 128, h: 28, w: 28, k: 3, stride: 1, pad: 1 },
         Case { batch: 2, cin: 512, cout: 256, h: 4, w: 6, k: 3, stride: 1, pad: 1 },
+        // 10 tiles: with AVX2 one block of 12, its second 6-tile unit partly past the last tile.
+        Case { batch: 1, cin: 128, cout: 32, h: 2, w: 20, k: 3, stride: 1, pad: 1 },
         // Odd sizes: the direct kernel.
         Case { batch: 1, cin: 32, cout: 32, h: 7, w: 8, k: 3, stride: 1, pad: 1 },
     ];
@@ -238,7 +241,7 @@ fn winograd_conv_matches_the_direct_kernel_and_candle() {
         for in_pad in [1, 2] {
             let xin = PaddedNhwc::from_nchw(&x, in_pad).unwrap();
             let even = c.h % 2 == 0 && c.w % 2 == 0;
-            assert_eq!(fast.uses_winograd(&xin), conv_winograd::available() && even, "{c:?}: which kernel runs");
+            assert_eq!(fast.uses_winograd(&xin), conv_winograd::chosen_for(c.cin) && even, "{c:?}: which kernel runs");
             assert!(!direct.uses_winograd(&xin));
             for (relu, with_res, out_pad) in EPILOGUES {
                 let resp = PaddedNhwc::from_nchw(&res, out_pad).unwrap();
@@ -374,8 +377,9 @@ fn frame(w: u32, h: u32) -> image::RgbImage {
 fn fast_extractor_matches_candle_for_both_variants() {
     let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
     // Base width 8 (tiny) keeps layer1 on the im2col path; 16 puts every 3×3/1 conv on the
-    // implicit one.
-    for (variant, base) in [(Variant::Crop, 8), (Variant::Frame, 8), (Variant::Crop, 16), (Variant::Frame, 16)] {
+    // implicit one; 64 gives layer 2 the 128 input channels from which AVX2 CPUs run
+    // F(2×2, 3×3) (`conv_winograd::chosen_for`).
+    for (variant, base) in [(Variant::Crop, 8), (Variant::Frame, 8), (Variant::Crop, 16), (Variant::Frame, 16), (Variant::Crop, 64)] {
         let mut cfg = ModelConfig::tiny(variant, vocab.clone());
         cfg.extractor.base_width = base;
         if variant == Variant::Crop {
@@ -401,7 +405,8 @@ fn fast_extractor_matches_candle_for_both_variants() {
         let direct = model.extractor.features(&input, &boxes, (160, 128), false).unwrap();
         let d = rel_diff(&direct, &plain);
         assert!(d <= TOL, "{variant:?} base {base}: direct vs candle {d}");
-        if conv_winograd::available() && base == 16 {
+        // Layer 2's 3×3/1 convs (2·base input channels) run on even maps at these sizes.
+        if base >= 16 && conv_winograd::chosen_for(2 * base) {
             assert!(direct.flatten_all().unwrap().to_vec1::<f32>().unwrap() != fast.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "{variant:?}: Winograd ran somewhere");
         }
         // Train mode never takes the fast path (it needs autograd): same as before switching back.

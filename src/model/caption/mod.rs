@@ -69,7 +69,7 @@ impl CaptionModel {
 
     /// Reduced precision for the beam search: the fast decoder streams its weights in f16
     /// (`on`) or f32. Returns whether it now does: `false` on the candle path (which is always
-    /// f32) or without AVX-512.
+    /// f32) or without AVX-512 or AVX2.
     pub fn set_half_decoder_weights(&mut self, on: bool) -> Result<bool> {
         match &mut self.fast {
             Some(fast) => std::sync::Arc::make_mut(fast).decoder.set_half_weights(on),

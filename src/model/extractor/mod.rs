@@ -28,7 +28,7 @@ pub enum Extractor {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ConvBackend {
     /// Our NHWC kernels (the default): f32 3×3/1 convs as Winograd F(2×2, 3×3), the other
-    /// f32 convs on the direct AVX-512 kernel (or GEMM), bf16 on AMX.
+    /// f32 convs on the direct AVX-512 or AVX2 kernel (or GEMM), bf16 on AMX.
     Fast,
     /// The same kernels without Winograd: every f32 conv direct (to compare the two).
     Direct,

@@ -1,7 +1,7 @@
 //! The conv weights (`ConvWeights`, shared by every kernel) and NHWC f32 convolution as GEMM
 //! (the `gemm` crate, AVX-512 kernels picked at run time), with the epilogue fused per tile and
 //! the work split into tiles over output pixels so both threads stay busy. Where the CPU has
-//! AVX-512, `forward` runs our own kernels instead — Winograd F(2×2, 3×3) for 3×3/1 convs on
+//! AVX-512 or AVX2 with FMA, `forward` runs our own kernels instead — Winograd F(2×2, 3×3) for 3×3/1 convs on
 //! even maps (`conv_winograd`, log entry 63), the direct kernel for the rest (`conv_direct`,
 //! 7–10 % faster than this GEMM on the trunk, log entry 54); this GEMM path is the fallback
 //! (`forward_gemm`).
@@ -168,14 +168,14 @@ impl ConvWeights {
         self.forward_on(x, ep, out_pad, self.direct.as_ref())
     }
 
-    /// Whether `forward` runs the direct AVX-512 kernel (`conv_direct`) rather than the GEMM.
+    /// Whether `forward` runs the direct kernel (`conv_direct`, AVX-512 or AVX2) rather than the GEMM.
     pub fn is_direct(&self) -> bool {
         self.direct.is_some()
     }
 
     /// Back to the GEMM path for `forward` (frees the direct kernel's panels and the Winograd
     /// weights, until the next `disable_bf16`): for comparing the two, and for testing the
-    /// fallback on a CPU that has AVX-512. (`enable_bf16` frees them too: a bf16 conv runs on
+    /// fallback on a CPU that has AVX-512 or AVX2. (`enable_bf16` frees them too: a bf16 conv runs on
     /// its tiles.)
     pub fn disable_direct(&mut self) {
         self.direct = None;
@@ -183,7 +183,7 @@ impl ConvWeights {
     }
 
     /// [`forward`](Self::forward) through the `gemm` crate: where the direct kernel cannot run
-    /// (no AVX-512, output channels not a multiple of 16).
+    /// (no AVX-512 or AVX2, output channels not a multiple of 16).
     pub fn forward_gemm(&self, x: &PaddedNhwc, ep: Epilogue, out_pad: usize) -> Result<PaddedNhwc> {
         self.forward_on(x, ep, out_pad, None)
     }

@@ -1,6 +1,11 @@
-//! f32 convolution on AVX-512 with our own register-blocked kernel instead of a GEMM library:
-//! the default f32 path wherever the CPU has AVX-512 and the output channels are a multiple
-//! of 16 (every conv of both trunks); the GEMM path of `conv` stays as the fallback.
+//! f32 convolution on AVX-512 or AVX2 with our own register-blocked kernel instead of a GEMM
+//! library: the default f32 path wherever the CPU has AVX-512, or AVX2 with FMA, and the output
+//! channels are a multiple of 16 (every conv of both trunks); the GEMM path of `conv` stays as
+//! the fallback.
+//!
+//! AVX2 (log entry 89) has 16 vector registers of 8 lanes, so its unit is 6 (or 5) pixels × one
+//! 16-channel tile, 12 accumulators, the classic SGEMM kernel's shape; the rest — panels, plan,
+//! tasks, epilogue — is the same code over `simd::Lanes16`. The description below is AVX-512's.
 //!
 //! Why not `gemm`: called per tile on views of the NHWC map, it re-packs its operands on every
 //! call (for a 512-channel 3×3 conv, 9.4 MB of weights per tile), writes its product to memory
@@ -30,19 +35,32 @@ use rayon::prelude::*;
 use super::buffers::AlignedF32;
 use super::conv::{ConvWeights, SendPtr};
 #[cfg(target_arch = "x86_64")]
-use super::conv_direct_asm::{k_steps_12x32, k_steps_14x32};
+use super::conv_direct_asm::{k_steps_12x32, k_steps_14x32, k_steps_5x16, k_steps_6x16};
+#[cfg(target_arch = "x86_64")]
+use super::simd::{Lanes16, Ymm2};
+use super::simd::{simd_level, SimdLevel};
 use super::segments::{channel_split, Segment, SegmentPlan};
 use super::nhwc::PaddedNhwc;
 
-/// Output pixels per work unit: 14, or 12 where rows cut into 12s recompute fewer pixels
-/// (`unit_pixels`; `conv_direct_asm` has both units and the register budget).
+/// Output pixels per work unit with AVX-512: 14, or 12 where rows cut into 12s recompute fewer
+/// pixels (`unit_pixels`; `conv_direct_asm` has both units and the register budget).
 const UNIT_PIXELS: [usize; 2] = [12, 14];
+/// The same with AVX2 (16 vector registers, one 16-channel tile per unit): 6, or 5.
+const UNIT_PIXELS_AVX2: [usize; 2] = [5, 6];
 /// K steps per iteration of the inner loop.
 const UNROLL: usize = 4;
 /// Output channels per panel and per accumulator vector.
 const N_TILE: usize = 16;
-/// Panels up to this size per task run pixels outer (half of a Sapphire Rapids core's L2).
-const PANELS_RESIDENT_BYTES: usize = 1 << 20;
+/// Panels up to this size per task run pixels outer: half of a core's L2 (1 MiB on Sapphire
+/// Rapids, 256 KiB on Zen 3), read once from sysfs; 1 MiB where it says nothing.
+fn panels_resident_bytes() -> usize {
+    static BYTES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *BYTES.get_or_init(|| {
+        let size = std::fs::read_to_string("/sys/devices/system/cpu/cpu0/cache/index2/size").ok();
+        let kib = size.and_then(|s| s.trim().strip_suffix('K').and_then(|k| k.parse::<usize>().ok()));
+        kib.map_or(1 << 20, |k| k * 1024 / 2)
+    })
+}
 
 /// The weights as one panel per 16 output channels: `[k·k·Cin][16]`, each row one 64-byte line
 /// (the kernel's aligned loads need it).
@@ -75,21 +93,24 @@ impl F32Panels {
     }
 }
 
-/// Whether this CPU runs the direct kernel (AVX-512 Foundation).
+/// Whether this CPU runs the direct kernel: AVX-512 Foundation (units of 12–14 pixels × 32
+/// channels) or AVX2 with FMA (5–6 pixels × 16 channels).
 pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+    simd_level() != SimdLevel::Baseline
+}
+
+/// The unit widths `[narrow, wide]` and the 16-channel tiles per unit on this CPU.
+fn unit_shape() -> ([usize; 2], usize) {
+    if simd_level() == SimdLevel::Avx512 {
+        (UNIT_PIXELS, 2)
+    } else {
+        (UNIT_PIXELS_AVX2, 1)
     }
 }
 
 impl ConvWeights {
-    /// The panels for this conv, where the direct kernel can run it (AVX-512, output channels
-    /// a multiple of 16); `None` leaves the conv on the GEMM path.
+    /// The panels for this conv, where the direct kernel can run it (AVX-512 or AVX2, output
+    /// channels a multiple of 16); `None` leaves the conv on the GEMM path.
     pub(super) fn pack_direct(&self) -> Option<F32Panels> {
         (available() && self.cout.is_multiple_of(N_TILE)).then(|| F32Panels::pack(&self.w, self.k * self.k * self.cin, self.cout))
     }
@@ -129,14 +150,16 @@ impl ConvWeights {
     /// The direct kernel's panels, or an error saying why this conv has none.
     pub(super) fn direct_panels(&self) -> candle_core::Result<&F32Panels> {
         self.direct.as_ref().ok_or_else(|| {
-            candle_core::Error::Msg("direct f32 conv: no panels (no AVX-512, output channels not a multiple of 16, or bf16 enabled)".into())
+            candle_core::Error::Msg("direct f32 conv: no panels (no AVX-512 or AVX2, output channels not a multiple of 16, or bf16 enabled)".into())
         })
     }
 
     /// The direct kernel's segment plan for input `x` and an output of `(oh, ow)` pixels and
-    /// border `out_pad`: 14-pixel units, or 12 where a row plan's rows take fewer in 12s.
+    /// border `out_pad`: 14-pixel units, or 12 where a row plan's rows take fewer in 12s (with
+    /// AVX2: 6, or 5).
     pub(super) fn direct_plan(&self, x: &PaddedNhwc, (oh, ow, out_pad): (usize, usize, usize)) -> SegmentPlan {
-        let width = if SegmentPlan::is_flat(self, x.wp(), x.pad, (ow, out_pad)) { UNIT_PIXELS[1] } else { unit_pixels(ow) };
+        let widths = unit_shape().0;
+        let width = if SegmentPlan::is_flat(self, x.wp(), x.pad, (ow, out_pad)) { widths[1] } else { unit_pixels(ow, widths) };
         SegmentPlan::with_rows(self, (x.batch, x.hp(), x.wp(), x.pad), (oh, ow, out_pad), width)
     }
 
@@ -163,14 +186,15 @@ impl ConvWeights {
 }
 
 /// The unit width for a row plan (its rows cut one by one, the last unit of each moved back to
-/// end at the row's end): the one that computes fewer pixels per row of `ow`, 14 on a tie. A
-/// flat plan's run spans the whole image, so it takes 14.
-fn unit_pixels(ow: usize) -> usize {
+/// end at the row's end): of `widths` (`[narrow, wide]`) the one that computes fewer pixels per
+/// row of `ow`, the wide one on a tie. A flat plan's run spans the whole image, so it takes
+/// the wide one.
+fn unit_pixels(ow: usize, widths: [usize; 2]) -> usize {
     let computed = |r: usize| if ow <= r { ow } else { ow.div_ceil(r) * r };
-    if computed(UNIT_PIXELS[0]) < computed(UNIT_PIXELS[1]) {
-        UNIT_PIXELS[0]
+    if computed(widths[0]) < computed(widths[1]) {
+        widths[0]
     } else {
-        UNIT_PIXELS[1]
+        widths[1]
     }
 }
 
@@ -190,27 +214,60 @@ struct Job<'a> {
 unsafe impl Sync for Job<'_> {}
 
 impl Job<'_> {
-    /// The segments `segs` for the 16-channel tiles `nts` (pairs from its start).
+    /// The segments `segs` for the 16-channel tiles `nts` (pairs from its start with AVX-512,
+    /// one by one with AVX2).
     ///
     /// # Safety
     /// `available()`; the segments come from the plan made for this conv, input and output;
     /// no other thread writes these pixels' channels of `nts` now.
     unsafe fn run(&self, segs: &[Segment], nts: std::ops::Range<usize>) {
         macro_rules! by_rows {
-            ($($r:literal)*) => {
+            ($run:ident, $max:expr, $($r:literal)*) => {
                 match self.rows {
-                    // SAFETY: this function's contract.
-                    $($r => unsafe { self.run_units::<$r>(segs, nts) },)*
-                    r => unreachable!("segments of {r} pixels (at most {})", UNIT_PIXELS[1]),
+                    // SAFETY: this function's contract, and the CPU has the unit's features.
+                    $($r => unsafe { self.$run::<$r>(segs, nts) },)*
+                    r => unreachable!("segments of {r} pixels (at most {})", $max),
                 }
             };
         }
-        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14);
+        match simd_level() {
+            SimdLevel::Avx512 => by_rows!(run_units_avx512, UNIT_PIXELS[1], 1 2 3 4 5 6 7 8 9 10 11 12 13 14),
+            SimdLevel::Avx2 => by_rows!(run_units_avx2, UNIT_PIXELS_AVX2[1], 1 2 3 4 5 6),
+            SimdLevel::Baseline => unreachable!("the direct conv runs only where `available()`"),
+        }
     }
 
-    /// `run` for segments of `R` pixels.
-    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
-    unsafe fn run_units<const R: usize>(&self, segs: &[Segment], nts: std::ops::Range<usize>) {
+    /// `run` for segments of `R` pixels, AVX-512.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_units_avx512<const R: usize>(&self, segs: &[Segment], nts: std::ops::Range<usize>) {
+        // SAFETY: `run`'s contract; the CPU has AVX-512.
+        unsafe { self.run_units::<std::arch::x86_64::__m512, R>(segs, nts) }
+    }
+
+    /// `run` for segments of `R` pixels, AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_units_avx2<const R: usize>(&self, segs: &[Segment], nts: std::ops::Range<usize>) {
+        // SAFETY: `run`'s contract; the CPU has AVX2 and FMA.
+        unsafe { self.run_units::<Ymm2, R>(segs, nts) }
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    unsafe fn run_units_avx512<const R: usize>(&self, _: &[Segment], _: std::ops::Range<usize>) {
+        unreachable!("the direct conv runs only where `available()`")
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    unsafe fn run_units_avx2<const R: usize>(&self, _: &[Segment], _: std::ops::Range<usize>) {
+        unreachable!("the direct conv runs only where `available()`")
+    }
+
+    /// `run` for segments of `R` pixels in lanes `L`, inlined into the caller that has `L`'s
+    /// instruction set.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn run_units<L: DirectLanes, const R: usize>(&self, segs: &[Segment], nts: std::ops::Range<usize>) {
         let conv = self.conv;
         let (cout, k) = (conv.cout, conv.k);
         let units = Units {
@@ -223,7 +280,7 @@ impl Job<'_> {
         };
         let xin = self.x.data.as_ptr();
         let res = self.residual.map(|r| r.data.as_ptr());
-        let pixels_outer = nts.len() * self.panels.k_len * N_TILE * 4 <= PANELS_RESIDENT_BYTES;
+        let pixels_outer = nts.len() * self.panels.k_len * N_TILE * 4 <= panels_resident_bytes();
         let one = |nt: usize, seg: &Segment| {
             let o = seg.o + nt * N_TILE;
             let b0 = self.panels.panel(nt);
@@ -236,26 +293,107 @@ impl Job<'_> {
                 let a = xin.add(seg.a);
                 let out = self.dst.at(o);
                 let r = res.map(|r| r.add(o));
-                if nt + 1 < nts.end {
-                    units.unit::<R, 2>(a, [b0, self.panels.panel(nt + 1)], bias, r, out);
+                if L::TILES == 2 && nt + 1 < nts.end {
+                    units.unit::<L, R, 2>(a, [b0, self.panels.panel(nt + 1)], bias, r, out);
                 } else {
-                    units.unit::<R, 1>(a, [b0], bias, r, out);
+                    units.unit::<L, R, 1>(a, [b0], bias, r, out);
                 }
             }
         };
         if pixels_outer {
             for seg in segs {
-                for nt in nts.clone().step_by(2) {
+                for nt in nts.clone().step_by(L::TILES) {
                     one(nt, seg);
                 }
             }
         } else {
-            for nt in nts.clone().step_by(2) {
-                for seg in segs {
-                    one(nt, seg);
+            // Channels outer. With AVX2, over groups of segments whose inputs stay in L2 beside
+            // one panel, so the input is read from L3 once per group instead of once per tile
+            // (log entry 89: the 3×3/2 layers 89–96 → … GFLOP/s); AVX-512 keeps one group, the
+            // order it was measured with.
+            let group = if L::TILES == 1 {
+                let seg_input = conv.k * ((R - 1) * conv.stride + conv.k) * conv.cin * 4;
+                (panels_resident_bytes() / 2 / seg_input.max(1)).max(1)
+            } else {
+                segs.len().max(1)
+            };
+            for chunk in segs.chunks(group) {
+                for nt in nts.clone().step_by(L::TILES) {
+                    for seg in chunk {
+                        one(nt, seg);
+                    }
                 }
             }
         }
+    }
+}
+
+/// The lanes of one instruction set as the direct kernel uses them: how many 16-channel tiles
+/// a main unit takes and its assembly loop.
+#[cfg(target_arch = "x86_64")]
+pub(super) trait DirectLanes: Lanes16 {
+    /// 16-channel tiles per unit: two with AVX-512's 32 registers, one with AVX2's 16.
+    const TILES: usize;
+
+    /// Runs an `R` × `NV` unit's products in assembly, where `conv_direct_asm` has that shape:
+    /// `rows` kernel rows of `steps` K values each, row `r`'s runs `r·row_bytes` after row 0's
+    /// (pixel `p`'s at `a + p·stride_bytes`), the weight rows of all kernel rows one after
+    /// another from `w[v]`. `false`: it has no such loop, and nothing ran.
+    ///
+    /// # Safety
+    /// As the assembly loops'; the CPU has this instruction set.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn asm_steps<const R: usize, const NV: usize>(acc: &mut [[Self; NV]; R], a: *const f32, stride_bytes: usize, w: [*const f32; NV], steps: usize, rows: usize, row_bytes: usize) -> bool;
+}
+
+#[cfg(target_arch = "x86_64")]
+impl DirectLanes for std::arch::x86_64::__m512 {
+    const TILES: usize = 2;
+
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn asm_steps<const R: usize, const NV: usize>(acc: &mut [[Self; NV]; R], a: *const f32, stride_bytes: usize, w: [*const f32; NV], steps: usize, rows: usize, row_bytes: usize) -> bool {
+        use std::arch::x86_64::__m512;
+        if !matches!((R, NV), (14, 2) | (12, 2)) {
+            return false;
+        }
+        // One call per kernel row, the order these loops were measured with.
+        for dy in 0..rows {
+            // SAFETY: `[[__m512; 2]; R]` and `[__m512; 2·R]` have one layout; the caller's bounds.
+            unsafe {
+                let (a, w0, w1) = (a.byte_add(dy * row_bytes), w[0].add(dy * steps * N_TILE), w[NV - 1].add(dy * steps * N_TILE));
+                if R == 14 {
+                    k_steps_14x32(&mut *acc.as_mut_ptr().cast::<[__m512; 28]>(), a, stride_bytes, w0, w1, steps);
+                } else {
+                    k_steps_12x32(&mut *acc.as_mut_ptr().cast::<[__m512; 24]>(), a, stride_bytes, w0, w1, steps);
+                }
+            }
+        }
+        true
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl DirectLanes for Ymm2 {
+    const TILES: usize = 1;
+
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn asm_steps<const R: usize, const NV: usize>(acc: &mut [[Self; NV]; R], a: *const f32, stride_bytes: usize, w: [*const f32; NV], steps: usize, rows: usize, row_bytes: usize) -> bool {
+        use std::arch::x86_64::__m256;
+        // All kernel rows in one call (the accumulators stay in registers): after a row's
+        // `4·steps` bytes, the next row starts `row_bytes − 4·steps` on.
+        let skip = row_bytes as isize - 4 * steps as isize;
+        // SAFETY: `Ymm2` is a transparent `[__m256; 2]`, so `[[Ymm2; 1]; R]` is `[__m256; 2·R]`;
+        // the caller's bounds; `rows ≥ 1` (a kernel has a row).
+        unsafe {
+            match (R, NV) {
+                (6, 1) => k_steps_6x16(&mut *acc.as_mut_ptr().cast::<[__m256; 12]>(), a, stride_bytes, w[0], steps, rows, skip),
+                (5, 1) => k_steps_5x16(&mut *acc.as_mut_ptr().cast::<[__m256; 10]>(), a, stride_bytes, w[0], steps, rows, skip),
+                _ => return false,
+            }
+        }
+        true
     }
 }
 
@@ -279,77 +417,61 @@ impl Units {
     /// `act(acc + bias + residual)` (the order of `epilogue::apply_in_place`) straight to `out`.
     ///
     /// # Safety
-    /// AVX-512F; `a` is pixel 0's first run (`Job::run_units`); `b[v]` a panel of this conv;
-    /// `bias[v]`, `res + p·cout + v·16` and `out + p·cout + v·16` readable / writable for 16
-    /// values each.
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    unsafe fn unit<const R: usize, const NV: usize>(self, a: *const f32, b: [*const f32; NV], bias: Option<*const f32>, res: Option<*const f32>, out: *mut f32) {
-        use std::arch::x86_64::*;
-        let mut acc = [[_mm512_setzero_ps(); NV]; R];
-        if NV == 2 && (R == 12 || R == 14) {
-            // The main units, in assembly (`conv_direct_asm`: with intrinsics their speed
-            // depended on the register allocator).
-            // SAFETY: `[[__m512; 2]; R]` and `[__m512; 2·R]` have one layout; the caller's bounds.
-            unsafe {
+    /// The CPU has `L`'s instruction set; `a` is pixel 0's first run (`Job::run_units`); `b[v]`
+    /// a panel of this conv; `bias[v]`, `res + p·cout + v·16` and `out + p·cout + v·16`
+    /// readable / writable for 16 values each.
+    #[inline(always)]
+    unsafe fn unit<L: DirectLanes, const R: usize, const NV: usize>(self, a: *const f32, b: [*const f32; NV], bias: Option<*const f32>, res: Option<*const f32>, out: *mut f32) {
+        // SAFETY: the caller's bounds, row by row.
+        unsafe {
+            let mut acc = [[L::zero(); NV]; R];
+            // The main units in assembly (`conv_direct_asm`: with intrinsics their speed
+            // depended on the register allocator), the other shapes (maps narrower than a unit,
+            // a last single tile) with intrinsics, kernel row by kernel row.
+            if !L::asm_steps(&mut acc, a, self.a_stride * 4, b, self.run, self.k, self.dy_step * 4) {
                 for dy in 0..self.k {
-                    let (off, a) = (dy * self.run * N_TILE, a.add(dy * self.dy_step));
-                    let (stride, w0, w1) = (self.a_stride * 4, b[0].add(off), b[NV - 1].add(off));
-                    if R == 14 {
-                        k_steps_14x32(&mut *acc.as_mut_ptr().cast::<[__m512; 28]>(), a, stride, w0, w1, self.run);
-                    } else {
-                        k_steps_12x32(&mut *acc.as_mut_ptr().cast::<[__m512; 24]>(), a, stride, w0, w1, self.run);
-                    }
+                    let ar = a.add(dy * self.dy_step);
+                    let rows: [*const f32; NV] = std::array::from_fn(|v| b[v].add(dy * self.run * N_TILE));
+                    self.accumulate_row(&mut acc, ar, rows);
                 }
             }
-        } else {
-            // SAFETY: the caller's bounds.
-            unsafe { self.accumulate(&mut acc, a, b) };
+            self.finish(&acc, bias, res, out);
         }
-        self.finish(&acc, bias, res, out);
     }
 
-    /// [`unit`](Self::unit)'s products with intrinsics, for the other unit shapes (maps
-    /// narrower than a unit, a last single 16-channel tile).
+    /// One kernel row of [`unit`](Self::unit)'s products with intrinsics: `ar` the first
+    /// pixel's run, `rows[v]` tile `v`'s weight rows for it.
     ///
     /// # Safety
     /// As `unit`.
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    unsafe fn accumulate<const R: usize, const NV: usize>(self, acc: &mut [[std::arch::x86_64::__m512; NV]; R], a: *const f32, b: [*const f32; NV]) {
-        use std::arch::x86_64::*;
-        for dy in 0..self.k {
-            // SAFETY: the caller's bounds, row by row.
+    #[inline(always)]
+    unsafe fn accumulate_row<L: Lanes16, const R: usize, const NV: usize>(self, acc: &mut [[L; NV]; R], ar: *const f32, rows: [*const f32; NV]) {
+        // One K step: one weight vector per tile, one broadcast per pixel.
+        let step = |acc: &mut [[L; NV]; R], q: usize| {
+            // SAFETY: the caller's bounds.
             unsafe {
-                let ar = a.add(dy * self.dy_step);
-                let rows: [*const f32; NV] = std::array::from_fn(|v| b[v].add(dy * self.run * N_TILE));
-                // One K step: two weight vectors, one broadcast per pixel.
-                let step = |acc: &mut [[__m512; NV]; R], q: usize| {
-                    let mut w = [_mm512_setzero_ps(); NV];
-                    for v in 0..NV {
-                        w[v] = _mm512_load_ps(rows[v].add(q * N_TILE));
-                    }
-                    for (p, acc_p) in acc.iter_mut().enumerate() {
-                        let xv = _mm512_set1_ps(*ar.add(p * self.a_stride + q));
-                        for v in 0..NV {
-                            acc_p[v] = _mm512_fmadd_ps(xv, w[v], acc_p[v]);
-                        }
-                    }
-                };
-                // Four steps per iteration: their addresses differ by constants, so the
-                // pixels' address arithmetic is paid once per four steps. (With 24
-                // accumulators this loop spilled to the stack depending on LLVM's register
-                // allocation — the reason the main units are in assembly.)
-                let whole = self.run / UNROLL * UNROLL;
-                for q in (0..whole).step_by(UNROLL) {
-                    for u in 0..UNROLL {
-                        step(acc, q + u);
-                    }
+                let mut w = [L::zero(); NV];
+                for v in 0..NV {
+                    w[v] = L::load(rows[v].add(q * N_TILE));
                 }
-                for q in whole..self.run {
-                    step(acc, q);
+                for (p, acc_p) in acc.iter_mut().enumerate() {
+                    let xv = L::splat(*ar.add(p * self.a_stride + q));
+                    for v in 0..NV {
+                        acc_p[v] = L::mul_add(xv, w[v], acc_p[v]);
+                    }
                 }
             }
+        };
+        // Four steps per iteration: their addresses differ by constants, so the pixels'
+        // address arithmetic is paid once per four steps.
+        let whole = self.run / UNROLL * UNROLL;
+        for q in (0..whole).step_by(UNROLL) {
+            for u in 0..UNROLL {
+                step(acc, q + u);
+            }
+        }
+        for q in whole..self.run {
+            step(acc, q);
         }
     }
 
@@ -357,40 +479,31 @@ impl Units {
     ///
     /// # Safety
     /// As `unit`.
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    unsafe fn finish<const R: usize, const NV: usize>(self, acc: &[[std::arch::x86_64::__m512; NV]; R], bias: Option<*const f32>, res: Option<*const f32>, out: *mut f32) {
-        use std::arch::x86_64::*;
-        let zero = _mm512_setzero_ps();
-        for (p, acc_p) in acc.iter().enumerate() {
-            // `v` also places the bias and output vectors; kept as the index loop the kernel's
-            // codegen was measured with.
-            #[allow(clippy::needless_range_loop)]
-            for v in 0..NV {
-                let at = p * self.cout + v * N_TILE;
-                // SAFETY: the caller's bounds.
-                unsafe {
+    #[inline(always)]
+    unsafe fn finish<L: Lanes16, const R: usize, const NV: usize>(self, acc: &[[L; NV]; R], bias: Option<*const f32>, res: Option<*const f32>, out: *mut f32) {
+        // SAFETY: the caller's bounds.
+        unsafe {
+            let zero = L::zero();
+            for (p, acc_p) in acc.iter().enumerate() {
+                // `v` also places the bias and output vectors; kept as the index loop the
+                // kernel's codegen was measured with.
+                #[allow(clippy::needless_range_loop)]
+                for v in 0..NV {
+                    let at = p * self.cout + v * N_TILE;
                     let mut y = acc_p[v];
                     if let Some(bias) = bias {
-                        y = _mm512_add_ps(y, _mm512_loadu_ps(bias.add(v * N_TILE)));
+                        y = L::add(y, L::load(bias.add(v * N_TILE)));
                     }
                     if let Some(r) = res {
-                        y = _mm512_add_ps(y, _mm512_loadu_ps(r.add(at)));
+                        y = L::add(y, L::load(r.add(at)));
                     }
                     if self.relu {
-                        y = _mm512_max_ps(y, zero);
+                        y = L::max(y, zero);
                     }
-                    _mm512_storeu_ps(out.add(at).cast::<MaybeUninit<f32>>().cast(), y);
+                    L::store(out.add(at).cast::<MaybeUninit<f32>>().cast(), y);
                 }
             }
         }
-    }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-impl Units {
-    unsafe fn unit<const R: usize, const NV: usize>(self, _: *const f32, _: [*const f32; NV], _: Option<*const f32>, _: Option<*const f32>, _: *mut f32) {
-        unreachable!("the direct conv runs only where `available()`")
     }
 }
 
@@ -404,7 +517,11 @@ mod tests {
         // (row width, width): 28 = 2 × 14; 32 → 36 pixels in 12s, 42 in 14s; 40 → 48 vs 42;
         // 20 → 24 vs 28; 84 → 84 both; a row narrower than both is one unit.
         for (ow, want) in [(28, 14), (56, 14), (112, 14), (32, 12), (20, 12), (40, 14), (84, 14), (13, 14), (9, 14)] {
-            assert_eq!(unit_pixels(ow), want, "rows of {ow}");
+            assert_eq!(unit_pixels(ow, UNIT_PIXELS), want, "rows of {ow}");
+        }
+        // AVX2: 14 → 15 pixels in 5s, 18 in 6s; 28 → 30 both; 112 → 115 vs 114; 20 → 20 vs 24.
+        for (ow, want) in [(14, 5), (28, 6), (56, 6), (112, 6), (20, 5), (7, 5), (4, 6)] {
+            assert_eq!(unit_pixels(ow, UNIT_PIXELS_AVX2), want, "AVX2 rows of {ow}");
         }
     }
 

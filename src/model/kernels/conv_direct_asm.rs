@@ -1,6 +1,7 @@
-//! The direct f32 conv's main work units in assembly: 12 or 14 output pixels × 32 output
-//! channels, the 24 or 28 accumulators pinned to `zmm0`–`zmm27` (docs/PERFORMANCE.md, log
-//! entries 54, 58, 59).
+//! The direct f32 conv's main work units in assembly: with AVX-512, 12 or 14 output pixels × 32
+//! output channels, the 24 or 28 accumulators pinned to `zmm0`–`zmm27` (docs/PERFORMANCE.md,
+//! log entries 54, 58, 59); with AVX2, 5 or 6 pixels × 16 channels in `ymm0`–`ymm11` (log
+//! entry 89, at the end of this file).
 //!
 //! Why assembly: written with intrinsics, the same loop ran at full speed or at half of it
 //! depending on how LLVM allocated the 32 vector registers. With four K steps per iteration it
@@ -25,7 +26,7 @@
 //! tile per four steps.
 
 use std::arch::asm;
-use std::arch::x86_64::__m512;
+use std::arch::x86_64::{__m256, __m512};
 
 /// One pixel of a K step: broadcast its input value (base register `$base`, index `$idx`, byte
 /// offset `$a`) into `zmm30`, then one FMA into each of its two accumulators.
@@ -136,4 +137,130 @@ k_steps!(
     ["zmm0" 0, "zmm1" 1, "zmm2" 2, "zmm3" 3, "zmm4" 4, "zmm5" 5, "zmm6" 6, "zmm7" 7, "zmm8" 8, "zmm9" 9, "zmm10" 10, "zmm11" 11,
      "zmm12" 12, "zmm13" 13, "zmm14" 14, "zmm15" 15, "zmm16" 16, "zmm17" 17, "zmm18" 18, "zmm19" 19, "zmm20" 20, "zmm21" 21, "zmm22" 22, "zmm23" 23,
      "zmm24" 24, "zmm25" 25, "zmm26" 26, "zmm27" 27]
+);
+
+/// AVX2's counterpart of `pixel!`: broadcast into `ymm14`, one FMA into each half of the
+/// pixel's 16 channels (`ymm12`, `ymm13` hold the weight row's two halves).
+macro_rules! pixel_ymm {
+    ($base:literal, $idx:literal, $a:literal, $acc0:literal, $acc1:literal) => {
+        concat!(
+            "vbroadcastss ymm14, dword ptr [{", $base, "}", $idx, " + ", $a, "]\n",
+            "vfmadd231ps ymm", $acc0, ", ymm12, ymm14\n",
+            "vfmadd231ps ymm", $acc1, ", ymm13, ymm14\n",
+        )
+    };
+}
+
+/// AVX2's counterpart of `pixels3!`.
+macro_rules! pixels3_ymm {
+    ($base:literal, $a:literal, $a0:literal, $a1:literal, $a2:literal, $a3:literal, $a4:literal, $a5:literal) => {
+        concat!(pixel_ymm!($base, "", $a, $a0, $a1), pixel_ymm!($base, " + {s}*1", $a, $a2, $a3), pixel_ymm!($base, " + {s}*2", $a, $a4, $a5))
+    };
+}
+
+/// One AVX2 K step: the weight row's two halves (`ymm12`, `ymm13`), then 6 or 5 pixels.
+macro_rules! step_ymm {
+    (6, $w:literal, $a:literal) => {
+        concat!(
+            "vmovaps ymm12, [{w} + ", $w, "]\n",
+            "vmovaps ymm13, [{w} + ", $w, " + 32]\n",
+            pixels3_ymm!("b0", $a, "0", "1", "2", "3", "4", "5"),
+            pixels3_ymm!("b1", $a, "6", "7", "8", "9", "10", "11"),
+        )
+    };
+    (5, $w:literal, $a:literal) => {
+        concat!(
+            "vmovaps ymm12, [{w} + ", $w, "]\n",
+            "vmovaps ymm13, [{w} + ", $w, " + 32]\n",
+            pixels3_ymm!("b0", $a, "0", "1", "2", "3", "4", "5"),
+            pixel_ymm!("b1", "", $a, "6", "7"),
+            pixel_ymm!("b1", " + {s}*1", $a, "8", "9"),
+        )
+    };
+}
+
+/// `fn $name(acc, a, stride_bytes, w, steps, rows, row_skip_bytes)`: the AVX2 units, `$pixels`
+/// pixels × one 16-channel tile. AVX2 has 16 vector registers: 2·6 accumulators, the weight
+/// row's two halves and the broadcast take 15 (the classic 6 × 16 SGEMM kernel's shape).
+///
+/// Unlike the AVX-512 loops these also walk the kernel rows (`rows` runs of `steps` values, the
+/// next run `row_skip_bytes` past the end of the last), so the accumulators stay in registers
+/// for the whole unit: with a short run per row (the 3-channel stems: 21 or 9 values), loading
+/// and storing 12 accumulators around every row cost a third of the stem's time (log entry 89).
+macro_rules! k_steps_ymm {
+    ($(#[$doc:meta])* $name:ident, $pixels:tt, [$($b:ident $i:literal),*], [$($reg:tt $k:literal),*]) => {
+        $(#[$doc])*
+        ///
+        /// `acc[2p + h] += Σ_r Σ_q x_{p,r}[q] · w[r·steps + q][8h..8h + 8]` over `rows` runs of
+        /// `steps` consecutive K values, where pixel `p`'s run `r` starts at byte
+        /// `p·stride_bytes + r·(4·steps + row_skip_bytes)` from `a` and the weight rows (16
+        /// values each, 64-byte aligned, one after another over all runs) at `w`.
+        ///
+        /// # Safety
+        /// AVX2 and FMA; `rows ≥ 1`; for every pixel and run the `steps` values are readable,
+        /// and the `16·steps·rows` values from `w`, which is 32-byte aligned.
+        #[target_feature(enable = "avx2,fma")]
+        #[allow(clippy::too_many_arguments)]
+        pub(super) unsafe fn $name(acc: &mut [__m256; 2 * $pixels], a: *const f32, stride_bytes: usize, w: *const f32, steps: usize, rows: usize, row_skip_bytes: isize) {
+            debug_assert!(rows >= 1);
+            let b: [*const f32; 2] = std::array::from_fn(|j| a.wrapping_byte_add(3 * j * stride_bytes));
+            // SAFETY: the caller's bounds: per run, `steps / 4` iterations of four steps, then
+            // `steps % 4` of one.
+            unsafe {
+                asm!(
+                    "6:",
+                    "mov {groups}, {g0}",
+                    "mov {rest}, {r0}",
+                    "test {groups}, {groups}",
+                    "jz 3f",
+                    "2:",
+                    step_ymm!($pixels, "0", "0"),
+                    step_ymm!($pixels, "64", "4"),
+                    step_ymm!($pixels, "128", "8"),
+                    step_ymm!($pixels, "192", "12"),
+                    $(concat!("add {", stringify!($b), "}, 16"),)*
+                    "add {w}, 256",
+                    "dec {groups}",
+                    "jnz 2b",
+                    "3:",
+                    "test {rest}, {rest}",
+                    "jz 5f",
+                    "4:",
+                    step_ymm!($pixels, "0", "0"),
+                    $(concat!("add {", stringify!($b), "}, 4"),)*
+                    "add {w}, 64",
+                    "dec {rest}",
+                    "jnz 4b",
+                    "5:",
+                    $(concat!("add {", stringify!($b), "}, {skip}"),)*
+                    "dec {rows}",
+                    "jnz 6b",
+                    $($b = inout(reg) b[$i] => _,)*
+                    w = inout(reg) w => _,
+                    s = in(reg) stride_bytes,
+                    g0 = in(reg) steps / 4,
+                    r0 = in(reg) steps % 4,
+                    skip = in(reg) row_skip_bytes,
+                    rows = inout(reg) rows => _,
+                    groups = out(reg) _,
+                    rest = out(reg) _,
+                    $(inout($reg) acc[$k],)*
+                    out("ymm12") _, out("ymm13") _, out("ymm14") _,
+                    options(nostack, readonly),
+                );
+            }
+        }
+    };
+}
+
+k_steps_ymm!(
+    /// The 6-pixel AVX2 unit.
+    k_steps_6x16, 6, [b0 0, b1 1],
+    ["ymm0" 0, "ymm1" 1, "ymm2" 2, "ymm3" 3, "ymm4" 4, "ymm5" 5, "ymm6" 6, "ymm7" 7, "ymm8" 8, "ymm9" 9, "ymm10" 10, "ymm11" 11]
+);
+
+k_steps_ymm!(
+    /// The 5-pixel AVX2 unit.
+    k_steps_5x16, 5, [b0 0, b1 1],
+    ["ymm0" 0, "ymm1" 1, "ymm2" 2, "ymm3" 3, "ymm4" 4, "ymm5" 5, "ymm6" 6, "ymm7" 7, "ymm8" 8, "ymm9" 9]
 );

@@ -1,6 +1,10 @@
 //! f32 3×3 stride-1 convolution by Winograd's minimal filtering F(2×2, 3×3): the f32 path of
-//! every 3×3/1 conv of both trunks where the CPU has AVX-512 (≈ 88 % of the paper crop
+//! every 3×3/1 conv of both trunks where the CPU has AVX-512 or AVX2 (≈ 88 % of the paper crop
 //! variant's multiply-adds), the direct kernel (`conv_direct`) for every other conv.
+//!
+//! With AVX2 (log entry 89) a block is 12 tiles, and its products run on the direct kernel's
+//! 6 × 16 AVX2 unit, one 16-channel tile of the pair at a time; the transforms are the same
+//! code over `simd::Lanes16`. The description below is AVX-512's.
 //!
 //! Why: the direct kernel already runs at ≈ 76 % of the FMA loop's rate (docs/PERFORMANCE.md,
 //! log entries 54–59), so no register blocking can take much more off it. F(2×2, 3×3) computes
@@ -41,13 +45,32 @@ use rayon::prelude::*;
 use super::buffers::{with_scratch, AlignedF32};
 use super::conv::{ConvWeights, SendPtr};
 #[cfg(target_arch = "x86_64")]
-use super::conv_direct_asm::k_steps_14x32;
+use super::conv_direct_asm::{k_steps_14x32, k_steps_6x16};
+#[cfg(target_arch = "x86_64")]
+use super::simd::{Lanes16, Ymm2};
+use super::simd::{simd_level, SimdLevel};
 use super::nhwc::PaddedNhwc;
 
 /// Output channels per panel and per vector.
 const N_TILE: usize = 16;
-/// Tiles per block: the rows of the direct kernel's 14-pixel unit.
+/// Tiles per block with AVX-512: the rows of the direct kernel's 14-pixel unit.
 const BLOCK_TILES: usize = 14;
+/// Tiles per block with AVX2: two of its 6-pixel units.
+const BLOCK_TILES_AVX2: usize = 12;
+/// Tiles per AVX2 product unit.
+const AVX2_UNIT: usize = 6;
+/// With AVX2, input channels from which F(2×2, 3×3) beats the direct kernel (see
+/// `pack_winograd`).
+const MIN_AVX2_CIN: usize = 128;
+
+/// Tiles per block on this CPU.
+fn block_tiles() -> usize {
+    if simd_level() == SimdLevel::Avx512 {
+        BLOCK_TILES
+    } else {
+        BLOCK_TILES_AVX2
+    }
+}
 /// Transformed values per tile (4×4).
 const XI: usize = 16;
 
@@ -100,17 +123,28 @@ impl WinogradWeights {
     }
 }
 
-/// Whether this CPU runs the Winograd conv (its products are the direct kernel's AVX-512 unit).
+/// Whether this CPU runs the Winograd conv (its products are the direct kernel's units: AVX-512
+/// or AVX2).
 pub fn available() -> bool {
     super::conv_direct::available()
 }
 
+/// Whether a 3×3/1 conv of `cin` input channels runs as F(2×2, 3×3) on this CPU: always with
+/// AVX-512; with AVX2 from 128 channels on. There the transforms cost more per product (twice
+/// the instructions per 16 channels, a quarter of the registers), and at 64 channels the direct
+/// kernel is faster (`examples/conv_layers`, AMD EPYC Zen 3: 64 → 64 on 224² 33.7 ms direct
+/// against 43.0 as F(2×2, 3×3); from 128 channels on F(2×2, 3×3) wins; log entry 89).
+pub fn chosen_for(cin: usize) -> bool {
+    available() && (simd_level() == SimdLevel::Avx512 || cin >= MIN_AVX2_CIN)
+}
+
 impl ConvWeights {
     /// The transformed weights, where this conv can run as F(2×2, 3×3): 3×3, stride 1,
-    /// padding 1, input channels a multiple of 16 and output channels a multiple of 32, AVX-512.
+    /// padding 1, input channels a multiple of 16 and output channels a multiple of 32, and
+    /// [`chosen_for`] its input channels.
     pub(super) fn pack_winograd(&self) -> Option<WinogradWeights> {
         let shape = self.k == 3 && self.stride == 1 && self.padding == 1 && self.cin.is_multiple_of(N_TILE) && self.cout.is_multiple_of(2 * N_TILE);
-        (shape && available()).then(|| WinogradWeights::pack(&self.w, self.cin, self.cout))
+        (shape && chosen_for(self.cin)).then(|| WinogradWeights::pack(&self.w, self.cin, self.cout))
     }
 
     /// Whether `forward` runs this conv on `x` as F(2×2, 3×3): weights transformed and an even
@@ -149,7 +183,8 @@ impl ConvWeights {
             tiles_per_image: (oh / 2) * (ow / 2),
         };
         let tiles = x.batch * job.tiles_per_image;
-        let blocks = tiles.div_ceil(BLOCK_TILES);
+        let block_tiles = block_tiles();
+        let blocks = tiles.div_ceil(block_tiles);
         let pairs = cout / (2 * N_TILE);
         // At least four tasks per thread: blocks first; where the blocks are fewer, ranges of
         // output-channel pairs too (each range re-does its blocks' input transform).
@@ -165,18 +200,16 @@ impl ConvWeights {
             })
             .collect();
         tasks.into_par_iter().for_each(|(pr, br)| {
-            with_scratch(XI * BLOCK_TILES * self.cin, |v| {
-                for block in br {
-                    let t0 = block * BLOCK_TILES;
-                    let n = BLOCK_TILES.min(tiles - t0);
-                    // SAFETY: `available()` (the weights exist); the tiles t0..t0+n are inside
-                    // the maps (even sizes, border ≥ 1); this task alone writes their channels
-                    // of pairs `pr` (tasks split blocks × pairs).
-                    unsafe {
-                        job.transform_input(t0, n, v);
-                        for pair in pr.clone() {
-                            job.products_and_output(t0, n, pair, v);
-                        }
+            with_scratch(XI * block_tiles * self.cin, |v| {
+                // SAFETY: `available()` (the weights exist, so the CPU has the features of
+                // `simd_level`); the blocks' tiles are inside the maps (even sizes, border ≥ 1);
+                // this task alone writes their channels of pairs `pr` (tasks split blocks ×
+                // pairs); `v` holds a block's transformed input.
+                unsafe {
+                    match simd_level() {
+                        SimdLevel::Avx512 => job.run_avx512(br, pr, tiles, v),
+                        SimdLevel::Avx2 => job.run_avx2(br, pr, tiles, v),
+                        SimdLevel::Baseline => unreachable!("the Winograd conv runs only where `available()`"),
                     }
                 }
             })
@@ -210,26 +243,66 @@ impl Job<'_> {
         (b, 2 * (r / self.tiles_x), 2 * (r % self.tiles_x))
     }
 
-    /// `V = Bᵀ·d·B` of tiles `t0..t0 + n` into `v` (`[16][14][Cin]`), `Bᵀ = [[1, 0, −1, 0],
+    /// Blocks `br` (of `tiles` in all) for output-channel pairs `pr`, AVX-512.
+    ///
+    /// # Safety
+    /// AVX-512F; `forward_winograd`'s task conditions; `v` holds 16·14·Cin values.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_avx512(&self, br: std::ops::Range<usize>, pr: std::ops::Range<usize>, tiles: usize, v: &mut [f32]) {
+        for block in br {
+            let t0 = block * BLOCK_TILES;
+            let n = BLOCK_TILES.min(tiles - t0);
+            // SAFETY: this function's contract.
+            unsafe {
+                self.transform_input::<std::arch::x86_64::__m512>(t0, n, BLOCK_TILES, v);
+                for pair in pr.clone() {
+                    self.products_and_output_avx512(t0, n, pair, v);
+                }
+            }
+        }
+    }
+
+    /// Blocks `br` (of `tiles` in all) for output-channel pairs `pr`, AVX2.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `forward_winograd`'s task conditions; `v` holds 16·12·Cin values.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_avx2(&self, br: std::ops::Range<usize>, pr: std::ops::Range<usize>, tiles: usize, v: &mut [f32]) {
+        for block in br {
+            let t0 = block * BLOCK_TILES_AVX2;
+            let n = BLOCK_TILES_AVX2.min(tiles - t0);
+            // SAFETY: this function's contract.
+            unsafe {
+                self.transform_input::<Ymm2>(t0, n, BLOCK_TILES_AVX2, v);
+                for pair in pr.clone() {
+                    self.products_and_output_avx2(t0, n, pair, v);
+                }
+            }
+        }
+    }
+
+    /// `V = Bᵀ·d·B` of tiles `t0..t0 + n` into `v` (`[16][block][Cin]`), `Bᵀ = [[1, 0, −1, 0],
     /// [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]`, 16 channels at a time.
     ///
     /// # Safety
-    /// AVX-512F; the tiles lie in the map (even size, border ≥ 1); `v` holds 16·14·Cin values.
+    /// The CPU has `L`'s instruction set; the tiles lie in the map (even size, border ≥ 1); `v`
+    /// holds 16·block·Cin values.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn transform_input(&self, t0: usize, n: usize, v: &mut [f32]) {
-        use std::arch::x86_64::*;
+    #[inline(always)]
+    unsafe fn transform_input<L: Lanes16>(&self, t0: usize, n: usize, block: usize, v: &mut [f32]) {
         let (x, cin) = (self.x, self.u.cin);
-        debug_assert!(v.len() >= XI * BLOCK_TILES * cin);
+        debug_assert!(v.len() >= XI * block * cin);
         let (src, dst) = (x.data.as_ptr(), v.as_mut_ptr());
-        for p in 0..BLOCK_TILES {
+        for p in 0..block {
             if p >= n {
                 // The block's last tiles beyond the map: zeros, so their (discarded) products
                 // stay finite.
                 for xi in 0..XI {
                     // SAFETY: inside `v` (above); through `dst`, the one pointer this
                     // function writes `v` by.
-                    unsafe { std::ptr::write_bytes(dst.add((xi * BLOCK_TILES + p) * cin), 0, cin) };
+                    unsafe { std::ptr::write_bytes(dst.add((xi * block + p) * cin), 0, cin) };
                 }
                 continue;
             }
@@ -239,22 +312,22 @@ impl Job<'_> {
             let (row, col) = (x.wp() * cin, cin);
             for c in (0..cin).step_by(N_TILE) {
                 // SAFETY: the 4×4 input pixels of this tile are inside the padded map; `v`'s
-                // bounds (above).
+                // bounds (above); `L`'s instruction set (the caller's).
                 unsafe {
-                    let d: [[__m512; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| _mm512_loadu_ps(src.add(o + i * row + j * col + c))));
+                    let d: [[L; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| L::load(src.add(o + i * row + j * col + c))));
                     // t = Bᵀ·d (over rows), then V = t·B (over columns).
-                    let t: [[__m512; 4]; 4] = std::array::from_fn(|j| {
+                    let t: [[L; 4]; 4] = std::array::from_fn(|j| {
                         let (d0, d1, d2, d3) = (d[0][j], d[1][j], d[2][j], d[3][j]);
-                        [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
+                        [L::sub(d0, d2), L::add(d1, d2), L::sub(d2, d1), L::sub(d1, d3)]
                     });
                     // Column `i` of all four rows of `t`, and `i` places the stores: an index
                     // loop, as in the rest of this hot transform.
                     #[allow(clippy::needless_range_loop)]
                     for i in 0..4 {
                         let (t0, t1, t2, t3) = (t[0][i], t[1][i], t[2][i], t[3][i]);
-                        let row_i = [_mm512_sub_ps(t0, t2), _mm512_add_ps(t1, t2), _mm512_sub_ps(t2, t1), _mm512_sub_ps(t1, t3)];
+                        let row_i = [L::sub(t0, t2), L::add(t1, t2), L::sub(t2, t1), L::sub(t1, t3)];
                         for (j, val) in row_i.into_iter().enumerate() {
-                            _mm512_storeu_ps(dst.add(((4 * i + j) * BLOCK_TILES + p) * cin + c), val);
+                            L::store(dst.add(((4 * i + j) * block + p) * cin + c), val);
                         }
                     }
                 }
@@ -262,56 +335,105 @@ impl Job<'_> {
         }
     }
 
-    /// The 16 products of output-channel pair `pair` for the block in `v`, then `Y = Aᵀ·M·A`
-    /// (`Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]`) with bias, residual and ReLU to the output.
+    /// The 16 products of output-channel pair `pair` for the block in `v` on AVX-512's 14 × 32
+    /// unit, then the output transform.
     ///
     /// # Safety
-    /// As `transform_input`, after it ran for this block; this task alone writes these
-    /// channels of these tiles.
+    /// As `run_avx512`, after `transform_input` ran for this block; this task alone writes
+    /// these channels of these tiles.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn products_and_output(&self, t0: usize, n: usize, pair: usize, v: &[f32]) {
-        use std::arch::x86_64::*;
+    #[inline(always)]
+    unsafe fn products_and_output_avx512(&self, t0: usize, n: usize, pair: usize, v: &[f32]) {
+        use std::arch::x86_64::{__m512, _mm512_setzero_ps};
         let cin = self.u.cin;
         let (nt0, nt1) = (2 * pair, 2 * pair + 1);
-        let mut m = [[_mm512_setzero_ps(); 2 * BLOCK_TILES]; XI];
+        // SAFETY: AVX-512 (the caller's).
+        let mut m = [[unsafe { _mm512_setzero_ps() }; 2 * BLOCK_TILES]; XI];
         for (xi, acc) in m.iter_mut().enumerate() {
             // SAFETY: `v`'s block ξ is 14 runs of `cin` values, `cin * 4` bytes apart; the
             // panels hold `cin` 64-byte aligned rows.
             unsafe { k_steps_14x32(acc, v.as_ptr().add(xi * BLOCK_TILES * cin), cin * 4, self.u.panel(nt0, xi), self.u.panel(nt1, xi), cin) };
         }
+        // SAFETY: the caller's.
+        unsafe { self.output::<__m512>(t0, n, pair, |xi, p, half| m[xi][2 * p + half]) };
+    }
+
+    /// The same on AVX2: per 16-channel tile of the pair and per ξ, the block's two 6-tile
+    /// units on the 6 × 16 kernel.
+    ///
+    /// # Safety
+    /// As `run_avx2`, after `transform_input` ran for this block; this task alone writes these
+    /// channels of these tiles.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn products_and_output_avx2(&self, t0: usize, n: usize, pair: usize, v: &[f32]) {
+        use std::arch::x86_64::{__m256, _mm256_setzero_ps};
+        let cin = self.u.cin;
+        // SAFETY: AVX2 (the caller's).
+        let zero = unsafe { _mm256_setzero_ps() };
+        // m[ξ][half][unit]: 2·6 accumulators of one unit, the kernel's layout.
+        let mut m = [[[[zero; 2 * AVX2_UNIT]; BLOCK_TILES_AVX2 / AVX2_UNIT]; 2]; XI];
+        for (xi, per_half) in m.iter_mut().enumerate() {
+            for (half, units) in per_half.iter_mut().enumerate() {
+                let w = self.u.panel(2 * pair + half, xi);
+                for (u, acc) in units.iter_mut().enumerate().take(n.div_ceil(AVX2_UNIT)) {
+                    // SAFETY: `v`'s block ξ is 12 runs of `cin` values, `cin * 4` bytes apart
+                    // (tiles 6u..6u + 6); the panel holds `cin` 64-byte aligned rows.
+                    unsafe { k_steps_6x16(acc, v.as_ptr().add((xi * BLOCK_TILES_AVX2 + u * AVX2_UNIT) * cin), cin * 4, w, cin, 1, 0) };
+                }
+            }
+        }
+        let at = |xi: usize, p: usize, half: usize| {
+            let acc: &[__m256; 2 * AVX2_UNIT] = &m[xi][half][p / AVX2_UNIT];
+            Ymm2([acc[2 * (p % AVX2_UNIT)], acc[2 * (p % AVX2_UNIT) + 1]])
+        };
+        // SAFETY: the caller's.
+        unsafe { self.output::<Ymm2>(t0, n, pair, at) };
+    }
+
+    /// `Y = Aᵀ·M·A` (`Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]`) of tiles `t0..t0 + n` for the two
+    /// 16-channel tiles of `pair`, with bias, residual and ReLU, to the output; `m(ξ, p, half)`
+    /// is product ξ of tile `t0 + p` for tile `half` of the pair.
+    ///
+    /// # Safety
+    /// The CPU has `L`'s instruction set; this task alone writes these channels of these tiles.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn output<L: Lanes16>(&self, t0: usize, n: usize, pair: usize, m: impl Fn(usize, usize, usize) -> L) {
         let (out, cout) = (self.dst, self.u.cout);
-        let zero = _mm512_setzero_ps();
+        // SAFETY: `L`'s instruction set (the caller's).
+        let zero = unsafe { L::zero() };
         let (owp, ohp) = (self.x.w + 2 * self.out_pad, self.x.h + 2 * self.out_pad);
         for p in 0..n {
             let (b, oy, ox) = self.tile(t0 + p);
             for half in 0..2 {
                 let ch = (2 * pair + half) * N_TILE;
-                let mv = |i: usize, j: usize| m[4 * i + j][2 * p + half];
-                // s = Aᵀ·M (over rows i), then Y = s·A (over columns j).
-                let s: [[__m512; 4]; 2] = [
-                    std::array::from_fn(|j| _mm512_add_ps(_mm512_add_ps(mv(0, j), mv(1, j)), mv(2, j))),
-                    std::array::from_fn(|j| _mm512_sub_ps(_mm512_sub_ps(mv(1, j), mv(2, j)), mv(3, j))),
-                ];
-                let bias = self.bias.map(|b| _mm512_loadu_ps(b[ch..].as_ptr()));
-                for (i, s_i) in s.iter().enumerate() {
-                    let y = [_mm512_add_ps(_mm512_add_ps(s_i[0], s_i[1]), s_i[2]), _mm512_sub_ps(_mm512_sub_ps(s_i[1], s_i[2]), s_i[3])];
-                    for (j, mut y) in y.into_iter().enumerate() {
-                        let at = ((b * ohp + oy + i + self.out_pad) * owp + ox + j + self.out_pad) * cout + ch;
-                        // SAFETY: pixel (b, oy + i, ox + j) is interior (even map); its
-                        // channels `ch..ch + 16` are this task's; the residual has the
-                        // output's geometry (`check_output`).
-                        unsafe {
+                let mv = |i: usize, j: usize| m(4 * i + j, p, half);
+                // SAFETY: `L`'s instruction set; the bias has `cout` values.
+                unsafe {
+                    // s = Aᵀ·M (over rows i), then Y = s·A (over columns j).
+                    let s: [[L; 4]; 2] = [
+                        std::array::from_fn(|j| L::add(L::add(mv(0, j), mv(1, j)), mv(2, j))),
+                        std::array::from_fn(|j| L::sub(L::sub(mv(1, j), mv(2, j)), mv(3, j))),
+                    ];
+                    let bias = self.bias.map(|b| L::load(b[ch..].as_ptr()));
+                    for (i, s_i) in s.iter().enumerate() {
+                        let y = [L::add(L::add(s_i[0], s_i[1]), s_i[2]), L::sub(L::sub(s_i[1], s_i[2]), s_i[3])];
+                        for (j, mut y) in y.into_iter().enumerate() {
+                            let at = ((b * ohp + oy + i + self.out_pad) * owp + ox + j + self.out_pad) * cout + ch;
+                            // Pixel (b, oy + i, ox + j) is interior (even map); its channels
+                            // `ch..ch + 16` are this task's; the residual has the output's
+                            // geometry (`check_output`).
                             if let Some(bias) = bias {
-                                y = _mm512_add_ps(y, bias);
+                                y = L::add(y, bias);
                             }
                             if let Some(r) = self.residual {
-                                y = _mm512_add_ps(y, _mm512_loadu_ps(r.data.as_ptr().add(at)));
+                                y = L::add(y, L::load(r.data.as_ptr().add(at)));
                             }
                             if self.relu {
-                                y = _mm512_max_ps(y, zero);
+                                y = L::max(y, zero);
                             }
-                            _mm512_storeu_ps(out.at(at).cast::<MaybeUninit<f32>>().cast(), y);
+                            L::store(out.at(at).cast::<MaybeUninit<f32>>().cast(), y);
                         }
                     }
                 }
@@ -320,12 +442,12 @@ impl Job<'_> {
     }
 
     #[cfg(not(target_arch = "x86_64"))]
-    unsafe fn transform_input(&self, _: usize, _: usize, _: &mut [f32]) {
+    unsafe fn run_avx512(&self, _: std::ops::Range<usize>, _: std::ops::Range<usize>, _: usize, _: &mut [f32]) {
         unreachable!("the Winograd conv runs only where `available()`")
     }
 
     #[cfg(not(target_arch = "x86_64"))]
-    unsafe fn products_and_output(&self, _: usize, _: usize, _: usize, _: &[f32]) {
+    unsafe fn run_avx2(&self, _: std::ops::Range<usize>, _: std::ops::Range<usize>, _: usize, _: &mut [f32]) {
         unreachable!("the Winograd conv runs only where `available()`")
     }
 }

@@ -1,5 +1,5 @@
 //! Inference-only CPU kernels for the extractor (issue #8): NHWC f32 convolution — 3×3/1 convs
-//! as Winograd F(2×2, 3×3) (`conv_winograd`), the others on our own AVX-512 kernel
+//! as Winograd F(2×2, 3×3) (`conv_winograd`), the others on our own AVX-512 or AVX2 kernel
 //! (`conv_direct`), else as GEMM (`conv`) — and bf16 on AMX (`conv_bf16`), with
 //! the bias (folded BN), residual add and ReLU fused per tile, the CBS depthwise kernel (fused
 //! with its bf16 conv in row bands, `conv_smoothed`), and the two poolings (the ImageNet stem's

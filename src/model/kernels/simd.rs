@@ -56,3 +56,111 @@ macro_rules! simd_fn {
     };
 }
 pub(crate) use simd_fn;
+
+/// Sixteen f32 lanes, the channel tile of every f32 kernel: one `__m512` with AVX-512, two
+/// `__m256` with AVX2 (`Ymm2`). The Winograd transforms and the direct conv's epilogue are
+/// written once over this and compiled per instruction set by a `#[target_feature]` caller;
+/// every method is `#[inline(always)]` so it is inlined into that caller and takes its features.
+///
+/// # Safety
+/// Every method may only run where the CPU has the instruction set of the implementation;
+/// `load`/`store` pointers must be valid for 16 values.
+#[cfg(target_arch = "x86_64")]
+pub(crate) trait Lanes16: Copy {
+    unsafe fn zero() -> Self;
+    unsafe fn load(p: *const f32) -> Self;
+    unsafe fn store(p: *mut f32, v: Self);
+    unsafe fn splat(x: f32) -> Self;
+    unsafe fn add(a: Self, b: Self) -> Self;
+    unsafe fn sub(a: Self, b: Self) -> Self;
+    unsafe fn max(a: Self, b: Self) -> Self;
+    /// `a·b + c`, fused.
+    unsafe fn mul_add(a: Self, b: Self, c: Self) -> Self;
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes16 for std::arch::x86_64::__m512 {
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        unsafe { std::arch::x86_64::_mm512_setzero_ps() }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        unsafe { std::arch::x86_64::_mm512_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, v: Self) {
+        unsafe { std::arch::x86_64::_mm512_storeu_ps(p, v) }
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self {
+        unsafe { std::arch::x86_64::_mm512_set1_ps(x) }
+    }
+    #[inline(always)]
+    unsafe fn add(a: Self, b: Self) -> Self {
+        unsafe { std::arch::x86_64::_mm512_add_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn sub(a: Self, b: Self) -> Self {
+        unsafe { std::arch::x86_64::_mm512_sub_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn max(a: Self, b: Self) -> Self {
+        unsafe { std::arch::x86_64::_mm512_max_ps(a, b) }
+    }
+    #[inline(always)]
+    unsafe fn mul_add(a: Self, b: Self, c: Self) -> Self {
+        unsafe { std::arch::x86_64::_mm512_fmadd_ps(a, b, c) }
+    }
+}
+
+/// Sixteen lanes as two AVX2 vectors (channels 0–7, 8–15).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+#[repr(transparent)]
+pub(crate) struct Ymm2(pub(crate) [std::arch::x86_64::__m256; 2]);
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes16 for Ymm2 {
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        unsafe { Self([std::arch::x86_64::_mm256_setzero_ps(); 2]) }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        use std::arch::x86_64::_mm256_loadu_ps;
+        unsafe { Self([_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))]) }
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, v: Self) {
+        use std::arch::x86_64::_mm256_storeu_ps;
+        unsafe {
+            _mm256_storeu_ps(p, v.0[0]);
+            _mm256_storeu_ps(p.add(8), v.0[1]);
+        }
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self {
+        unsafe { Self([std::arch::x86_64::_mm256_set1_ps(x); 2]) }
+    }
+    #[inline(always)]
+    unsafe fn add(a: Self, b: Self) -> Self {
+        use std::arch::x86_64::_mm256_add_ps;
+        unsafe { Self([_mm256_add_ps(a.0[0], b.0[0]), _mm256_add_ps(a.0[1], b.0[1])]) }
+    }
+    #[inline(always)]
+    unsafe fn sub(a: Self, b: Self) -> Self {
+        use std::arch::x86_64::_mm256_sub_ps;
+        unsafe { Self([_mm256_sub_ps(a.0[0], b.0[0]), _mm256_sub_ps(a.0[1], b.0[1])]) }
+    }
+    #[inline(always)]
+    unsafe fn max(a: Self, b: Self) -> Self {
+        use std::arch::x86_64::_mm256_max_ps;
+        unsafe { Self([_mm256_max_ps(a.0[0], b.0[0]), _mm256_max_ps(a.0[1], b.0[1])]) }
+    }
+    #[inline(always)]
+    unsafe fn mul_add(a: Self, b: Self, c: Self) -> Self {
+        use std::arch::x86_64::_mm256_fmadd_ps;
+        unsafe { Self([_mm256_fmadd_ps(a.0[0], b.0[0], c.0[0]), _mm256_fmadd_ps(a.0[1], b.0[1], c.0[1])]) }
+    }
+}

@@ -133,7 +133,7 @@ impl FastDecoder {
     /// Every product of a beam step (the packed layers and the vocabulary projection) streams
     /// its weight in f16 (`on`) or f32: reduced precision, see `small_gemm`. The encoder-level
     /// keys/values (`enc_kv`, once per image) stay f32. All or nothing: on an error every layer
-    /// is back in f32. Returns whether the layers now stream f16 (`false` without AVX-512).
+    /// is back in f32. Returns whether the layers now stream f16 (`false` without AVX-512 or AVX2).
     pub fn set_half_weights(&mut self, on: bool) -> Result<bool> {
         let result = self.packed_layers_mut().try_fold(true, |all, d| Ok::<_, candle_core::Error>(d.set_half(on)? && all));
         match result {

@@ -65,7 +65,7 @@ impl Dense {
     }
 
     /// The same layer on the few-row kernel of [`small_gemm`](super::small_gemm) where this
-    /// CPU has it (AVX-512). Its sums are ordered differently from `gemm`'s, so results differ
+    /// CPU has it (AVX-512 or AVX2). Its sums are ordered differently from `gemm`'s, so results differ
     /// from candle's by rounding: fine for the decoder, not for the encoder, whose outputs feed
     /// the reference mask's exact-zero test (see `encoder.rs`).
     pub fn packed(mut self) -> Self {
@@ -81,7 +81,7 @@ impl Dense {
     }
 
     /// Stream a packed weight in f16 (`on`) or f32 (see `small_gemm`). Returns whether the
-    /// layer now streams f16: `false` where it runs on `gemm` (not packed: no AVX-512).
+    /// layer now streams f16: `false` where it runs on `gemm` (not packed: no AVX-512 or AVX2).
     pub fn set_half(&mut self, on: bool) -> Result<bool> {
         match &mut self.packed {
             Some(p) if on => p.enable_half().map_err(|e| candle_core::Error::Msg(format!("fast caption: {e}")))?,

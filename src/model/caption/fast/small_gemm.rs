@@ -3,7 +3,9 @@
 //! ~3.7 MB of weights per layer per step. A general GEMM re-packs the weight on every call,
 //! which doubles that traffic; here it is packed once, at load, into panels of 64 columns
 //! (`[panel][k][64]`, contiguous), and an AVX-512 kernel keeps up to 6 rows × 64 outputs in
-//! registers while it reads each panel once, front to back.
+//! registers while it reads each panel once, front to back. With AVX2 (16 registers of 8
+//! lanes; log entry 90) it keeps 6 rows × 16 outputs and passes over a panel four times, one
+//! 64-byte line of each panel row per pass, so memory still delivers each panel once.
 //!
 //! Reduced precision (`--precision bf16`, issue #8) keeps a second copy of the panels in IEEE
 //! half precision (f16): half the bytes to stream, widened to f32 in registers
@@ -80,9 +82,16 @@ impl PackedWeight {
         self.half.is_some()
     }
 
-    /// Whether this CPU runs the packed kernel (else the caller uses a general GEMM).
+    /// Whether this CPU runs the packed kernel (else the caller uses a general GEMM): AVX-512,
+    /// or AVX2 with FMA and F16C (every AVX2 CPU with FMA has F16C; checked all the same).
     pub fn available() -> bool {
-        crate::model::kernels::simd::simd_level() == crate::model::kernels::simd::SimdLevel::Avx512
+        use crate::model::kernels::simd::{simd_level, SimdLevel};
+        match simd_level() {
+            SimdLevel::Avx512 => true,
+            #[cfg(target_arch = "x86_64")]
+            SimdLevel::Avx2 => std::arch::is_x86_feature_detected!("f16c"),
+            _ => false,
+        }
     }
 
     /// `out[m, n] = x[m, k] W + bias` (bias `[n]` or none). Only call when [`Self::available`].
@@ -99,7 +108,7 @@ impl PackedWeight {
     /// two threads (half the panels each) instead of a `rayon::join`. Each panel's arithmetic
     /// is the same on either thread.
     pub fn forward_in(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32], team: Option<&PanelTeam>) {
-        assert!(Self::available(), "packed kernel needs AVX-512");
+        assert!(Self::available(), "packed kernel needs AVX-512 or AVX2");
         assert_eq!(x.len(), m * self.k);
         assert_eq!(out.len(), m * self.n);
         if let Some(b) = bias {
@@ -107,7 +116,7 @@ impl PackedWeight {
         }
         let panels = self.n.div_ceil(PANEL);
         let dst = OutPtr(out.as_mut_ptr());
-        // SAFETY (all arms): AVX-512 is available and the sizes are as the kernel expects
+        // SAFETY (all arms): AVX-512 or AVX2 is available and the sizes are as the kernel expects
         // (asserted above); the two halves write disjoint column ranges of `out`.
         let half = panels / 2;
         if let (true, Some(team)) = (self.splits(), team) {
@@ -142,6 +151,16 @@ impl PackedWeight {
 
     #[cfg(target_arch = "x86_64")]
     unsafe fn rows_dispatch<const HALF: bool>(&self, rows: usize, xs: &[f32], bias: Option<&[f32]>, o: *mut f32, p: usize) {
+        if crate::model::kernels::simd::simd_level() != crate::model::kernels::simd::SimdLevel::Avx512 {
+            return match rows {
+                6 => self.rows_avx2::<6, HALF>(xs, bias, o, p),
+                5 => self.rows_avx2::<5, HALF>(xs, bias, o, p),
+                4 => self.rows_avx2::<4, HALF>(xs, bias, o, p),
+                3 => self.rows_avx2::<3, HALF>(xs, bias, o, p),
+                2 => self.rows_avx2::<2, HALF>(xs, bias, o, p),
+                _ => self.rows_avx2::<1, HALF>(xs, bias, o, p),
+            };
+        }
         match rows {
             6 => self.rows_avx512::<6, HALF>(xs, bias, o, p),
             5 => self.rows_avx512::<5, HALF>(xs, bias, o, p),
@@ -157,7 +176,7 @@ impl PackedWeight {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn rows_avx512<const R: usize, const HALF: bool>(&self, x: &[f32], bias: Option<&[f32]>, out: *mut f32, p: usize) {
-        let (k, n) = (self.k, self.n);
+        let k = self.k;
         let mut tile = [0f32; MAX_ROWS * PANEL];
         let half = self.half.as_deref().unwrap_or(&[]);
         let w = self.data.as_ptr().add(p * k * PANEL);
@@ -184,13 +203,58 @@ impl PackedWeight {
                 a[3] = _mm512_fmadd_ps(xb, w3, a[3]);
             }
         }
-        let c0 = p * PANEL;
-        let cols = (n - c0).min(PANEL);
         for (r, a) in acc.iter().enumerate() {
             let t = tile.as_mut_ptr().add(r * PANEL);
             for (j, v) in a.iter().enumerate() {
                 _mm512_storeu_ps(t.add(16 * j), *v);
             }
+        }
+        self.store_tile::<R>(&tile, bias, out, p);
+    }
+
+    /// [`rows_avx512`](Self::rows_avx512) with AVX2: the panel in four passes of 16 columns
+    /// (12 accumulators, two weight vectors and the broadcast in the 16 registers). Pass `j`
+    /// reads the `j`-th 64-byte line of every panel row.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn rows_avx2<const R: usize, const HALF: bool>(&self, x: &[f32], bias: Option<&[f32]>, out: *mut f32, p: usize) {
+        let k = self.k;
+        let mut tile = [0f32; MAX_ROWS * PANEL];
+        let half = self.half.as_deref().unwrap_or(&[]);
+        let w = self.data.as_ptr().add(p * k * PANEL);
+        let wh = half.as_ptr().wrapping_add(p * k * PANEL);
+        for j in 0..PANEL / 16 {
+            let mut acc = [[_mm256_setzero_ps(); 2]; R];
+            for kk in 0..k {
+                let (w0, w1) = if HALF {
+                    let wk = wh.add(kk * PANEL + 16 * j) as *const __m128i;
+                    (_mm256_cvtph_ps(_mm_loadu_si128(wk)), _mm256_cvtph_ps(_mm_loadu_si128(wk.add(1))))
+                } else {
+                    let wk = w.add(kk * PANEL + 16 * j);
+                    (_mm256_loadu_ps(wk), _mm256_loadu_ps(wk.add(8)))
+                };
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xb = _mm256_set1_ps(*x.get_unchecked(r * k + kk));
+                    a[0] = _mm256_fmadd_ps(xb, w0, a[0]);
+                    a[1] = _mm256_fmadd_ps(xb, w1, a[1]);
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                let t = tile.as_mut_ptr().add(r * PANEL + 16 * j);
+                _mm256_storeu_ps(t, a[0]);
+                _mm256_storeu_ps(t.add(8), a[1]);
+            }
+        }
+        self.store_tile::<R>(&tile, bias, out, p);
+    }
+
+    /// `R` rows of panel `p`'s products (`tile`, `[R][64]`) plus the bias to their columns of
+    /// `out`, leaving the zero-padded columns past `n`.
+    unsafe fn store_tile<const R: usize>(&self, tile: &[f32; MAX_ROWS * PANEL], bias: Option<&[f32]>, out: *mut f32, p: usize) {
+        let n = self.n;
+        let c0 = p * PANEL;
+        let cols = (n - c0).min(PANEL);
+        for r in 0..R {
             let dst = std::slice::from_raw_parts_mut(out.add(r * n + c0), cols);
             let src = &tile[r * PANEL..r * PANEL + cols];
             match bias {
@@ -229,7 +293,7 @@ mod tests {
     fn kernel_available() -> bool {
         let ok = PackedWeight::available();
         if !ok {
-            eprintln!("no AVX-512 on this CPU: the packed kernel is not used here");
+            eprintln!("no AVX-512 or AVX2 on this CPU: the packed kernel is not used here");
         }
         ok
     }
