@@ -11,6 +11,10 @@
 //! ```
 //!
 //! `CONV_LAYERS_BATCH=N` runs every layer on N images at once (six crops: `crop` with `N=6`).
+//! `CONV_LAYERS_BASE=N` scales the widths to base width N (the default model's 16) instead of
+//! the paper's 64. The `f32 ms` column is the path `forward` takes (Winograd, the direct
+//! kernel or the `gemm` crate, `conv_direct::chosen_for`), `direct ms` the direct kernel
+//! forced, `gemm ms` the `gemm` crate's path (`forward_gemm`), timed in turn.
 //!
 //! `crop`: the paper crop variant's trunk instead (CIFAR-stem ResNet18 on one 224×224 crop,
 //! stride 1 until layer 2); its CBS blurs are not convolutions of this table.
@@ -75,12 +79,14 @@ fn main() -> anyhow::Result<()> {
         ("l4 1x1/2", 256, 512, 1, 2, 0, h4 / 4, w4 / 4, 1),
         ("l4 3x3/1", 512, 512, 3, 1, 1, h4 / 8, w4 / 8, 3),
     ];
-    let layers = if crop { crop_layers } else { frame_layers };
+    let base: usize = std::env::var("CONV_LAYERS_BASE").ok().map(|v| v.parse()).transpose()?.unwrap_or(64);
+    let scale = |c: usize| if c == 3 { 3 } else { c * base / 64 };
+    let layers = (if crop { crop_layers } else { frame_layers }).map(|(name, cin, cout, k, s, p, ih, iw, count)| (name, scale(cin), scale(cout), k, s, p, ih, iw, count));
     let batch: usize = std::env::var("CONV_LAYERS_BATCH").ok().map(|v| v.parse()).transpose()?.unwrap_or(1);
     let stat = if std::env::var("CONV_LAYERS_STAT").is_ok_and(|s| s == "min") { "min" } else { "median" };
-    println!("{batch} × {w}x{h}, {} threads, {stat} of {iters}", rayon::current_num_threads());
-    println!("{:<12} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "layer", "count", "GFLOP", "f32 ms", "direct ms", "bf16 ms", "f32 GF/s", "bf16 GF/s", "round ms");
-    let (mut tot32, mut totd, mut tot16, mut totg) = (0.0, 0.0, 0.0, 0.0);
+    println!("{batch} × {w}x{h}, base width {base}, {} threads, {stat} of {iters}", rayon::current_num_threads());
+    println!("{:<12} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}", "layer", "count", "GFLOP", "f32 ms", "direct ms", "gemm ms", "bf16 ms", "f32 GF/s", "bf16 GF/s", "round ms");
+    let (mut tot32, mut totd, mut totgemm, mut tot16, mut totg) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for (name, cin, cout, k, s, p, ih, iw, count) in layers {
         let x = Tensor::randn(0f32, 1f32, (batch, cin, ih, iw), &Device::Cpu)?;
         let wt = Tensor::randn(0f32, 0.1f32, (cout, cin, k, k), &Device::Cpu)?;
@@ -92,16 +98,20 @@ fn main() -> anyhow::Result<()> {
         let ep = Epilogue { residual: None, relu: true };
         let mut direct = conv.clone();
         direct.disable_winograd();
-        // f32 and direct in turn, so a drift of the host's speed reaches both.
-        let (mut t32, mut td) = (Vec::new(), Vec::new());
+        direct.force_direct();
+        // f32, direct and gemm in turn, so a drift of the host's speed reaches all three.
+        let (mut t32, mut td, mut tg) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..iters {
             for (conv, times) in [(&conv, &mut t32), (&direct, &mut td)] {
                 let t = Instant::now();
                 std::hint::black_box(conv.forward(&xin, ep, 1).unwrap());
                 times.push(t.elapsed().as_secs_f64() * 1e3);
             }
+            let t = Instant::now();
+            std::hint::black_box(conv.forward_gemm(&xin, ep, 1).unwrap());
+            tg.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        let (t32, td) = (median(t32), median(td));
+        let (t32, td, tgemm) = (median(t32), median(td), median(tg));
         let mut round_ms = f64::NAN;
         let t16 = if bf16.is_ok() {
             conv.enable_bf16()?;
@@ -119,14 +129,15 @@ fn main() -> anyhow::Result<()> {
         } else {
             f64::NAN
         };
-        println!("{name:<12} {count:>6} {gflop:>9.3} {t32:>9.2} {td:>9.2} {t16:>9.2} {:>9.1} {:>9.1} {round_ms:>9.2}", gflop / t32 * 1e3, gflop / t16 * 1e3);
+        println!("{name:<12} {count:>6} {gflop:>9.3} {t32:>9.2} {td:>9.2} {tgemm:>9.2} {t16:>9.2} {:>9.1} {:>9.1} {round_ms:>9.2}", gflop / t32 * 1e3, gflop / t16 * 1e3);
+        totgemm += tgemm * count as f64;
         tot16 += round_ms * count as f64;
         tot32 += t32 * count as f64;
         totd += td * count as f64;
         tot16 += t16 * count as f64;
         totg += gflop * count as f64;
     }
-    println!("{:<12} {:>6} {totg:>9.3} {tot32:>9.2} {totd:>9.2} {tot16:>9.2} {:>9.1} {:>9.1}", "all convs", "", totg / tot32 * 1e3, totg / tot16 * 1e3);
+    println!("{:<12} {:>6} {totg:>9.3} {tot32:>9.2} {totd:>9.2} {totgemm:>9.2} {tot16:>9.2} {:>9.1} {:>9.1}", "all convs", "", totg / tot32 * 1e3, totg / tot16 * 1e3);
     println!("(GFLOP as a direct conv counts them: the f32 column's rate is an effective one where Winograd runs)");
     Ok(())
 }

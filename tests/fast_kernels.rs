@@ -141,13 +141,21 @@ fn check_conv_cases(cases: &[Case], round: fn(&Tensor) -> Tensor, tol: f32, bf16
                     got
                 }
                 None => {
-                    // The direct AVX-512 kernel where it applies, and the GEMM fallback always.
-                    assert_eq!(fast.is_direct(), conv_direct::available() && c.cout % 16 == 0, "case {i}: which f32 kernel runs");
-                    let gemm = fast.forward_gemm(&xin, ep, out_pad).unwrap();
+                    // The direct kernel where it applies and is chosen (`conv_direct::chosen_for`:
+                    // every such conv with AVX-512, fewer with AVX2), forced where it applies,
+                    // and the GEMM fallback always.
+                    let chosen = conv_direct::available() && c.cout % 16 == 0 && conv_direct::chosen_for(c.k, c.stride, c.cin);
+                    assert_eq!(fast.is_direct(), chosen, "case {i}: which f32 kernel runs");
                     let want = reference_epilogue(&conv, &bias, &res, with_res, relu);
-                    let d = rel_diff(&gemm.to_nchw(&cpu()).unwrap(), &want);
-                    assert!(d <= tol, "case {i} (relu {relu}, residual {with_res}, out_pad {out_pad}): GEMM path rel diff {d}");
-                    assert_eq!(border_max(&gemm), 0.0, "case {i}: GEMM path: non-zero border");
+                    let mut forced = fast.clone();
+                    forced.disable_winograd();
+                    forced.force_direct();
+                    assert_eq!(forced.is_direct(), conv_direct::available() && c.cout % 16 == 0, "case {i}: forced direct kernel");
+                    for (path, got) in [("GEMM path", fast.forward_gemm(&xin, ep, out_pad).unwrap()), ("forced direct kernel", forced.forward(&xin, ep, out_pad).unwrap())] {
+                        let d = rel_diff(&got.to_nchw(&cpu()).unwrap(), &want);
+                        assert!(d <= tol, "case {i} (relu {relu}, residual {with_res}, out_pad {out_pad}): {path} rel diff {d}");
+                        assert_eq!(border_max(&got), 0.0, "case {i}: {path}: non-zero border");
+                    }
                     fast.forward(&xin, ep, out_pad).unwrap()
                 }
             };
@@ -217,7 +225,7 @@ fn conv_matches_candle_conv2d_with_fused_epilogue() {
 /// F(2×2, 3×3) (`conv_winograd`) against candle's conv2d and against the direct kernel on the
 /// same operands, every epilogue: within 1e-5 of the largest value of the direct kernel's
 /// output (only the order of the sums differs), 1e-4 of candle's. Blocks of 14 tiles (12 with
-/// AVX2) that end mid-image and past the last tile, batches, 16 to 512 input channels (from 128
+/// AVX2) that end mid-image and past the last tile, batches, 16 to 512 input channels (from 256
 /// with AVX2, `conv_winograd::chosen_for`), ranges of one pair of output tiles (256 channels of
 /// 512 inputs); odd maps stay on the direct kernel.
 #[test]
@@ -228,8 +236,10 @@ fn winograd_conv_matches_the_direct_kernel_and_candle() {
         Case { batch: 3, cin: 32, cout: 96, h: 8, w: 6, k: 3, stride: 1, pad: 1 },
         Case { batch: 1, cin: 128, cout: 128, h: 28, w: 28, k: 3, stride: 1, pad: 1 },
         Case { batch: 2, cin: 512, cout: 256, h: 4, w: 6, k: 3, stride: 1, pad: 1 },
-        // 10 tiles: with AVX2 one block of 12, its second 6-tile unit partly past the last tile.
-        Case { batch: 1, cin: 128, cout: 32, h: 2, w: 20, k: 3, stride: 1, pad: 1 },
+        // With AVX2 (from 256 input channels): 10 tiles, one block of 12 whose second 6-tile
+        // unit runs partly past the last tile; 30 tiles, three blocks, the last one partial.
+        Case { batch: 1, cin: 256, cout: 32, h: 2, w: 20, k: 3, stride: 1, pad: 1 },
+        Case { batch: 1, cin: 256, cout: 64, h: 10, w: 12, k: 3, stride: 1, pad: 1 },
         // Odd sizes: the direct kernel.
         Case { batch: 1, cin: 32, cout: 32, h: 7, w: 8, k: 3, stride: 1, pad: 1 },
     ];
@@ -377,7 +387,7 @@ fn frame(w: u32, h: u32) -> image::RgbImage {
 fn fast_extractor_matches_candle_for_both_variants() {
     let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
     // Base width 8 (tiny) keeps layer1 on the im2col path; 16 puts every 3×3/1 conv on the
-    // implicit one; 64 gives layer 2 the 128 input channels from which AVX2 CPUs run
+    // implicit one; 64 gives layer 3 the 256 input channels from which AVX2 CPUs run
     // F(2×2, 3×3) (`conv_winograd::chosen_for`).
     for (variant, base) in [(Variant::Crop, 8), (Variant::Frame, 8), (Variant::Crop, 16), (Variant::Frame, 16), (Variant::Crop, 64)] {
         let mut cfg = ModelConfig::tiny(variant, vocab.clone());
@@ -405,8 +415,8 @@ fn fast_extractor_matches_candle_for_both_variants() {
         let direct = model.extractor.features(&input, &boxes, (160, 128), false).unwrap();
         let d = rel_diff(&direct, &plain);
         assert!(d <= TOL, "{variant:?} base {base}: direct vs candle {d}");
-        // Layer 2's 3×3/1 convs (2·base input channels) run on even maps at these sizes.
-        if base >= 16 && conv_winograd::chosen_for(2 * base) {
+        // Layer 3's 3×3/1 convs (4·base input channels) run on even maps at these sizes.
+        if base >= 16 && conv_winograd::chosen_for(4 * base) {
             assert!(direct.flatten_all().unwrap().to_vec1::<f32>().unwrap() != fast.flatten_all().unwrap().to_vec1::<f32>().unwrap(), "{variant:?}: Winograd ran somewhere");
         }
         // Train mode never takes the fast path (it needs autograd): same as before switching back.
@@ -784,6 +794,8 @@ fn smoothed_f32_unit_equals_conv_then_depthwise() {
         // The bands run the direct kernel: the two passes of the same kernel are the reference
         // (the model takes the bands only where F(2×2, 3×3) does not run, `f32_bands_pay`).
         conv.disable_winograd();
+        // Where this CPU would take the `gemm` path for it (AVX2, `conv_direct::chosen_for`).
+        conv.force_direct();
         let dw = DepthwiseWeights::from_kernel(&rand(&[c.cout, 1, 3, 3]), &rand(&[c.cout])).unwrap();
         if !conv.is_direct() {
             let e = conv_smoothed::forward_smoothed(&conv, &dw, &x, Epilogue::default(), 1, Bf16Outputs::F32).err().expect("no direct kernel").to_string();
@@ -809,7 +821,9 @@ fn pooled_f32_stem_equals_conv_then_max_pool() {
     for c in POOLED_CASES {
         let name = format!("{c:?}");
         let x = PaddedNhwc::from_nchw(&rand(&[c.batch, c.cin, c.h, c.w]), c.pad).unwrap();
-        let conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), Some(&rand(&[c.cout])), c.stride, c.pad).unwrap();
+        let mut conv = ConvWeights::from_oihw(&rand(&[c.cout, c.cin, c.k, c.k]), Some(&rand(&[c.cout])), c.stride, c.pad).unwrap();
+        // Where this CPU would take the `gemm` path for it (AVX2, `conv_direct::chosen_for`).
+        conv.force_direct();
         let ep = Epilogue { residual: None, relu: true };
         if !conv.is_direct() {
             assert!(conv_pooled::forward_pooled(&conv, &x, ep, 1, Bf16Outputs::F32).is_err(), "{name}: no direct kernel");

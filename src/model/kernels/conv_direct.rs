@@ -99,6 +99,27 @@ pub fn available() -> bool {
     simd_level() != SimdLevel::Baseline
 }
 
+/// Whether `forward` takes the direct kernel for a conv of `k`×`k`, `stride`, `cin` input
+/// channels on this CPU, where it can: always with AVX-512; with AVX2 only for the convs it
+/// runs faster than the `gemm` crate's AVX2 kernels. Measured side by side per layer
+/// (`examples/conv_layers`, AMD EPYC Zen 3, 2 threads, log entry 91): at the paper widths on
+/// 640×512 the `gemm` path won the 7×7/2 stem (14.7 against 24.6 ms), layer 1 (11.7 / 13.8),
+/// the 64 → 128 3×3/2 conv (6.3 / 7.5) and every 1×1/2 shortcut (up to 2× faster), tied the
+/// 128 → 256 3×3/2, and lost the 256 → 512 3×3/2 (6.9 / 5.7); at base width 16 (the default
+/// model) it won every layer under 64 channels. The 3×3/1 convs that run as F(2×2, 3×3) keep
+/// the panels too: their odd maps run the direct kernel (`conv_winograd::chosen_for`). Why the
+/// AVX2 unit loses where it does is not known yet.
+pub fn chosen_for(k: usize, stride: usize, cin: usize) -> bool {
+    match simd_level() {
+        SimdLevel::Avx512 => true,
+        SimdLevel::Avx2 => k == 3 && (cin >= MIN_AVX2_DIRECT_CIN || (stride == 1 && super::conv_winograd::chosen_for(cin))),
+        SimdLevel::Baseline => false,
+    }
+}
+
+/// With AVX2, input channels from which the direct kernel runs the 3×3 convs (`chosen_for`).
+const MIN_AVX2_DIRECT_CIN: usize = 256;
+
 /// The unit widths `[narrow, wide]` and the 16-channel tiles per unit on this CPU.
 fn unit_shape() -> ([usize; 2], usize) {
     if simd_level() == SimdLevel::Avx512 {
@@ -110,9 +131,24 @@ fn unit_shape() -> ([usize; 2], usize) {
 
 impl ConvWeights {
     /// The panels for this conv, where the direct kernel can run it (AVX-512 or AVX2, output
-    /// channels a multiple of 16); `None` leaves the conv on the GEMM path.
+    /// channels a multiple of 16) and is the faster path (`chosen_for`); `None` leaves the conv
+    /// on the GEMM path.
     pub(super) fn pack_direct(&self) -> Option<F32Panels> {
+        chosen_for(self.k, self.stride, self.cin).then(|| self.pack_direct_anyway()).flatten()
+    }
+
+    /// The panels wherever the direct kernel can run this conv, chosen or not.
+    fn pack_direct_anyway(&self) -> Option<F32Panels> {
         (available() && self.cout.is_multiple_of(N_TILE)).then(|| F32Panels::pack(&self.w, self.k * self.k * self.cin, self.cout))
+    }
+
+    /// The direct kernel for `forward` wherever it can run this conv, also where the `gemm`
+    /// path is faster (`chosen_for`): for tests and for timing the two side by side. No-op
+    /// while the conv computes in bf16.
+    pub fn force_direct(&mut self) {
+        if self.direct.is_none() && self.bf16.is_none() {
+            self.direct = self.pack_direct_anyway();
+        }
     }
 
     /// `act(conv(x) + bias + residual)` on the direct kernel into a new map with `out_pad`

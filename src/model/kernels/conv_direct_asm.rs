@@ -28,23 +28,28 @@
 use std::arch::asm;
 use std::arch::x86_64::{__m256, __m512};
 
-/// One pixel of a K step: broadcast its input value (base register `$base`, index `$idx`, byte
-/// offset `$a`) into `zmm30`, then one FMA into each of its two accumulators.
+/// One pixel of a K step on vector registers `$v` (`"zmm"` or `"ymm"`): broadcast its input
+/// value (base register `$base`, index `$idx`, byte offset `$a`) into register `$x`, then one
+/// FMA with each of the weight registers `$w0`, `$w1` into its two accumulators.
 macro_rules! pixel {
-    ($base:literal, $idx:literal, $a:literal, $acc0:literal, $acc1:literal) => {
+    ($v:literal, $w0:literal, $w1:literal, $x:literal; $base:literal, $idx:literal, $a:literal, $acc0:literal, $acc1:literal) => {
         concat!(
-            "vbroadcastss zmm30, dword ptr [{", $base, "}", $idx, " + ", $a, "]\n",
-            "vfmadd231ps zmm", $acc0, ", zmm28, zmm30\n",
-            "vfmadd231ps zmm", $acc1, ", zmm29, zmm30\n",
+            "vbroadcastss ", $v, $x, ", dword ptr [{", $base, "}", $idx, " + ", $a, "]\n",
+            "vfmadd231ps ", $v, $acc0, ", ", $v, $w0, ", ", $v, $x, "\n",
+            "vfmadd231ps ", $v, $acc1, ", ", $v, $w1, ", ", $v, $x, "\n",
         )
     };
 }
 
 /// The three pixels of base register `$base` (its own address, then one and two strides on),
-/// with accumulators `$acc`: two per pixel.
+/// with accumulators `$acc`: two per pixel (registers as for `pixel!`).
 macro_rules! pixels3 {
-    ($base:literal, $a:literal, $a0:literal, $a1:literal, $a2:literal, $a3:literal, $a4:literal, $a5:literal) => {
-        concat!(pixel!($base, "", $a, $a0, $a1), pixel!($base, " + {s}*1", $a, $a2, $a3), pixel!($base, " + {s}*2", $a, $a4, $a5))
+    ($v:literal, $w0:literal, $w1:literal, $x:literal; $base:literal, $a:literal, $a0:literal, $a1:literal, $a2:literal, $a3:literal, $a4:literal, $a5:literal) => {
+        concat!(
+            pixel!($v, $w0, $w1, $x; $base, "", $a, $a0, $a1),
+            pixel!($v, $w0, $w1, $x; $base, " + {s}*1", $a, $a2, $a3),
+            pixel!($v, $w0, $w1, $x; $base, " + {s}*2", $a, $a4, $a5),
+        )
     };
 }
 
@@ -56,14 +61,14 @@ macro_rules! step {
         concat!(
             "vmovaps zmm28, [{w0} + ", $w, "]\n",
             "vmovaps zmm29, [{w1} + ", $w, "]\n",
-            pixels3!("b0", $a, "0", "1", "2", "3", "4", "5"),
-            pixels3!("b1", $a, "6", "7", "8", "9", "10", "11"),
-            pixels3!("b2", $a, "12", "13", "14", "15", "16", "17"),
-            pixels3!("b3", $a, "18", "19", "20", "21", "22", "23"),
+            pixels3!("zmm", "28", "29", "30"; "b0", $a, "0", "1", "2", "3", "4", "5"),
+            pixels3!("zmm", "28", "29", "30"; "b1", $a, "6", "7", "8", "9", "10", "11"),
+            pixels3!("zmm", "28", "29", "30"; "b2", $a, "12", "13", "14", "15", "16", "17"),
+            pixels3!("zmm", "28", "29", "30"; "b3", $a, "18", "19", "20", "21", "22", "23"),
         )
     };
     (14, $w:literal, $a:literal) => {
-        concat!(step!(12, $w, $a), pixel!("b4", "", $a, "24", "25"), pixel!("b4", " + {s}*1", $a, "26", "27"))
+        concat!(step!(12, $w, $a), pixel!("zmm", "28", "29", "30"; "b4", "", $a, "24", "25"), pixel!("zmm", "28", "29", "30"; "b4", " + {s}*1", $a, "26", "27"))
     };
 }
 
@@ -139,42 +144,23 @@ k_steps!(
      "zmm24" 24, "zmm25" 25, "zmm26" 26, "zmm27" 27]
 );
 
-/// AVX2's counterpart of `pixel!`: broadcast into `ymm14`, one FMA into each half of the
-/// pixel's 16 channels (`ymm12`, `ymm13` hold the weight row's two halves).
-macro_rules! pixel_ymm {
-    ($base:literal, $idx:literal, $a:literal, $acc0:literal, $acc1:literal) => {
-        concat!(
-            "vbroadcastss ymm14, dword ptr [{", $base, "}", $idx, " + ", $a, "]\n",
-            "vfmadd231ps ymm", $acc0, ", ymm12, ymm14\n",
-            "vfmadd231ps ymm", $acc1, ", ymm13, ymm14\n",
-        )
-    };
-}
-
-/// AVX2's counterpart of `pixels3!`.
-macro_rules! pixels3_ymm {
-    ($base:literal, $a:literal, $a0:literal, $a1:literal, $a2:literal, $a3:literal, $a4:literal, $a5:literal) => {
-        concat!(pixel_ymm!($base, "", $a, $a0, $a1), pixel_ymm!($base, " + {s}*1", $a, $a2, $a3), pixel_ymm!($base, " + {s}*2", $a, $a4, $a5))
-    };
-}
-
 /// One AVX2 K step: the weight row's two halves (`ymm12`, `ymm13`), then 6 or 5 pixels.
 macro_rules! step_ymm {
     (6, $w:literal, $a:literal) => {
         concat!(
             "vmovaps ymm12, [{w} + ", $w, "]\n",
             "vmovaps ymm13, [{w} + ", $w, " + 32]\n",
-            pixels3_ymm!("b0", $a, "0", "1", "2", "3", "4", "5"),
-            pixels3_ymm!("b1", $a, "6", "7", "8", "9", "10", "11"),
+            pixels3!("ymm", "12", "13", "14"; "b0", $a, "0", "1", "2", "3", "4", "5"),
+            pixels3!("ymm", "12", "13", "14"; "b1", $a, "6", "7", "8", "9", "10", "11"),
         )
     };
     (5, $w:literal, $a:literal) => {
         concat!(
             "vmovaps ymm12, [{w} + ", $w, "]\n",
             "vmovaps ymm13, [{w} + ", $w, " + 32]\n",
-            pixels3_ymm!("b0", $a, "0", "1", "2", "3", "4", "5"),
-            pixel_ymm!("b1", "", $a, "6", "7"),
-            pixel_ymm!("b1", " + {s}*1", $a, "8", "9"),
+            pixels3!("ymm", "12", "13", "14"; "b0", $a, "0", "1", "2", "3", "4", "5"),
+            pixel!("ymm", "12", "13", "14"; "b1", "", $a, "6", "7"),
+            pixel!("ymm", "12", "13", "14"; "b1", " + {s}*1", $a, "8", "9"),
         )
     };
 }

@@ -61,7 +61,7 @@ const BLOCK_TILES_AVX2: usize = 12;
 const AVX2_UNIT: usize = 6;
 /// With AVX2, input channels from which F(2×2, 3×3) beats the direct kernel (see
 /// `pack_winograd`).
-const MIN_AVX2_CIN: usize = 128;
+const MIN_AVX2_CIN: usize = 256;
 
 /// Tiles per block on this CPU.
 fn block_tiles() -> usize {
@@ -130,10 +130,12 @@ pub fn available() -> bool {
 }
 
 /// Whether a 3×3/1 conv of `cin` input channels runs as F(2×2, 3×3) on this CPU: always with
-/// AVX-512; with AVX2 from 128 channels on. There the transforms cost more per product (twice
-/// the instructions per 16 channels, a quarter of the registers), and at 64 channels the direct
-/// kernel is faster (`examples/conv_layers`, AMD EPYC Zen 3: 64 → 64 on 224² 33.7 ms direct
-/// against 43.0 as F(2×2, 3×3); from 128 channels on F(2×2, 3×3) wins; log entry 89).
+/// AVX-512; with AVX2 from 256 channels on. There the transforms cost more per product (twice
+/// the instructions per 16 channels, a quarter of the registers): at 64 channels the direct
+/// kernel was faster (`examples/conv_layers`, AMD EPYC Zen 3: 64 → 64 on 224² 33.7 ms direct
+/// against 43.0 as F(2×2, 3×3)), and the `gemm` crate's path faster still (log entry 91); at
+/// 128 the `gemm` path was 3–13 % faster (640×512: 9.1 against 10.0 ms; 224²: 21.3 / 22.5);
+/// at 256 and 512, F(2×2, 3×3) 20–30 % faster than either (log entries 89, 91).
 pub fn chosen_for(cin: usize) -> bool {
     available() && (simd_level() == SimdLevel::Avx512 || cin >= MIN_AVX2_CIN)
 }
