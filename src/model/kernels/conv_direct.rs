@@ -100,25 +100,14 @@ pub fn available() -> bool {
 }
 
 /// Whether `forward` takes the direct kernel for a conv of `k`×`k`, `stride`, `cin` input
-/// channels on this CPU, where it can: always with AVX-512; with AVX2 only for the convs it
-/// runs faster than the `gemm` crate's AVX2 kernels. Measured side by side per layer
-/// (`examples/conv_layers`, AMD EPYC Zen 3, 2 threads, log entry 91): at the paper widths on
-/// 640×512 the `gemm` path won the 7×7/2 stem (14.7 against 24.6 ms), layer 1 (11.7 / 13.8),
-/// the 64 → 128 3×3/2 conv (6.3 / 7.5) and every 1×1/2 shortcut (up to 2× faster), tied the
-/// 128 → 256 3×3/2, and lost the 256 → 512 3×3/2 (6.9 / 5.7); at base width 16 (the default
-/// model) it won every layer under 64 channels. The 3×3/1 convs that run as F(2×2, 3×3) keep
-/// the panels too: their odd maps run the direct kernel (`conv_winograd::chosen_for`). Why the
-/// AVX2 unit loses where it does is not known yet.
-pub fn chosen_for(k: usize, stride: usize, cin: usize) -> bool {
-    match simd_level() {
-        SimdLevel::Avx512 => true,
-        SimdLevel::Avx2 => k == 3 && (cin >= MIN_AVX2_DIRECT_CIN || (stride == 1 && super::conv_winograd::chosen_for(cin))),
-        SimdLevel::Baseline => false,
-    }
+/// channels on this CPU, where it can: wherever it has AVX-512 or AVX2. (Log entry 91 first
+/// kept most AVX2 convs on the `gemm` crate, measured faster then; that measurement was of a
+/// build whose lane operations were out-of-line calls, entry 92. With those inlined the AVX2
+/// direct kernel beat `gemm` on every layer of the 640×512 trunk, `examples/conv_layers`.)
+/// The arguments stay for a rule per shape, should a CPU need one.
+pub fn chosen_for(_k: usize, _stride: usize, _cin: usize) -> bool {
+    available()
 }
-
-/// With AVX2, input channels from which the direct kernel runs the 3×3 convs (`chosen_for`).
-const MIN_AVX2_DIRECT_CIN: usize = 256;
 
 /// The unit widths `[narrow, wide]` and the 16-channel tiles per unit on this CPU.
 fn unit_shape() -> ([usize; 2], usize) {
@@ -314,39 +303,22 @@ impl Job<'_> {
             cout,
             relu: self.relu,
         };
-        let xin = self.x.data.as_ptr();
-        let res = self.residual.map(|r| r.data.as_ptr());
         let pixels_outer = nts.len() * self.panels.k_len * N_TILE * 4 <= panels_resident_bytes();
-        let one = |nt: usize, seg: &Segment| {
-            let o = seg.o + nt * N_TILE;
-            let b0 = self.panels.panel(nt);
-            let bias = conv.bias.as_deref().map(|b| b[nt * N_TILE..].as_ptr());
-            // SAFETY: the segment's A runs lie inside `x` (the plan's windows: `R` pixels
-            // `stride·Cin` apart, `k` rows of `k·Cin` values); panels `nt`, `nt + 1` exist when
-            // used; output and residual values `o + p·cout + 0..16·NV` are this task's pixels
-            // and channels, inside maps of the output's geometry.
-            unsafe {
-                let a = xin.add(seg.a);
-                let out = self.dst.at(o);
-                let r = res.map(|r| r.add(o));
-                if L::TILES == 2 && nt + 1 < nts.end {
-                    units.unit::<L, R, 2>(a, [b0, self.panels.panel(nt + 1)], bias, r, out);
-                } else {
-                    units.unit::<L, R, 1>(a, [b0], bias, r, out);
-                }
-            }
-        };
+        // `one_unit` is called directly, not through a closure: a closure does not take this
+        // function's target features, so the lane operations inlined into it became calls
+        // (seen in the disassembly).
         if pixels_outer {
             for seg in segs {
                 for nt in nts.clone().step_by(L::TILES) {
-                    one(nt, seg);
+                    // SAFETY: the caller's contract.
+                    unsafe { self.one_unit::<L, R>(units, nt, seg, nts.end) };
                 }
             }
         } else {
             // Channels outer. With AVX2, over groups of segments whose inputs stay in L2 beside
             // one panel, so the input is read from L3 once per group instead of once per tile
-            // (log entry 89: the 3×3/2 layers 89–96 → … GFLOP/s); AVX-512 keeps one group, the
-            // order it was measured with.
+            // (log entry 89: the paper crop's 3×3/2 layers 19.2 / 20.8 / 14.1 → 13.9 / 12.3 /
+            // 11.7 ms); AVX-512 keeps one group, the order it was measured with.
             let group = if L::TILES == 1 {
                 let seg_input = conv.k * ((R - 1) * conv.stride + conv.k) * conv.cin * 4;
                 (panels_resident_bytes() / 2 / seg_input.max(1)).max(1)
@@ -356,9 +328,39 @@ impl Job<'_> {
             for chunk in segs.chunks(group) {
                 for nt in nts.clone().step_by(L::TILES) {
                     for seg in chunk {
-                        one(nt, seg);
+                        // SAFETY: the caller's contract.
+                        unsafe { self.one_unit::<L, R>(units, nt, seg, nts.end) };
                     }
                 }
+            }
+        }
+    }
+}
+
+impl Job<'_> {
+    /// Segment `seg` for the 16-channel tile `nt` (and `nt + 1` where the unit takes two and
+    /// it is below `end`).
+    ///
+    /// # Safety
+    /// As `run`; the CPU has `L`'s instruction set.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn one_unit<L: DirectLanes, const R: usize>(&self, units: Units, nt: usize, seg: &Segment, end: usize) {
+        let o = seg.o + nt * N_TILE;
+        let b0 = self.panels.panel(nt);
+        let bias = self.conv.bias.as_deref().map(|b| b[nt * N_TILE..].as_ptr());
+        // SAFETY: the segment's A runs lie inside `x` (the plan's windows: `R` pixels
+        // `stride·Cin` apart, `k` rows of `k·Cin` values); panels `nt`, `nt + 1` exist when
+        // used; output and residual values `o + p·cout + 0..16·NV` are this task's pixels and
+        // channels, inside maps of the output's geometry.
+        unsafe {
+            let a = self.x.data.as_ptr().add(seg.a);
+            let out = self.dst.at(o);
+            let r = self.residual.map(|r| r.data.as_ptr().add(o));
+            if L::TILES == 2 && nt + 1 < end {
+                units.unit::<L, R, 2>(a, [b0, self.panels.panel(nt + 1)], bias, r, out);
+            } else {
+                units.unit::<L, R, 1>(a, [b0], bias, r, out);
             }
         }
     }
@@ -482,32 +484,39 @@ impl Units {
     /// As `unit`.
     #[inline(always)]
     unsafe fn accumulate_row<L: Lanes16, const R: usize, const NV: usize>(self, acc: &mut [[L; NV]; R], ar: *const f32, rows: [*const f32; NV]) {
-        // One K step: one weight vector per tile, one broadcast per pixel.
-        let step = |acc: &mut [[L; NV]; R], q: usize| {
-            // SAFETY: the caller's bounds.
-            unsafe {
-                let mut w = [L::zero(); NV];
-                for v in 0..NV {
-                    w[v] = L::load(rows[v].add(q * N_TILE));
-                }
-                for (p, acc_p) in acc.iter_mut().enumerate() {
-                    let xv = L::splat(*ar.add(p * self.a_stride + q));
-                    for v in 0..NV {
-                        acc_p[v] = L::mul_add(xv, w[v], acc_p[v]);
-                    }
-                }
-            }
-        };
         // Four steps per iteration: their addresses differ by constants, so the pixels'
         // address arithmetic is paid once per four steps.
         let whole = self.run / UNROLL * UNROLL;
+        // SAFETY (both loops): the caller's bounds.
         for q in (0..whole).step_by(UNROLL) {
             for u in 0..UNROLL {
-                step(acc, q + u);
+                unsafe { self.k_step(acc, ar, rows, q + u) };
             }
         }
         for q in whole..self.run {
-            step(acc, q);
+            unsafe { self.k_step(acc, ar, rows, q) };
+        }
+    }
+
+    /// One K step `q` of `accumulate_row`: one weight vector per tile, one broadcast per pixel.
+    /// A method, not a closure, for the caller's target features (see `Job::run_units`).
+    ///
+    /// # Safety
+    /// As `unit`.
+    #[inline(always)]
+    unsafe fn k_step<L: Lanes16, const R: usize, const NV: usize>(self, acc: &mut [[L; NV]; R], ar: *const f32, rows: [*const f32; NV], q: usize) {
+        // SAFETY: the caller's bounds.
+        unsafe {
+            let mut w = [L::zero(); NV];
+            for v in 0..NV {
+                w[v] = L::load(rows[v].add(q * N_TILE));
+            }
+            for (p, acc_p) in acc.iter_mut().enumerate() {
+                let xv = L::splat(*ar.add(p * self.a_stride + q));
+                for v in 0..NV {
+                    acc_p[v] = L::mul_add(xv, w[v], acc_p[v]);
+                }
+            }
         }
     }
 

@@ -61,7 +61,7 @@ const BLOCK_TILES_AVX2: usize = 12;
 const AVX2_UNIT: usize = 6;
 /// With AVX2, input channels from which F(2×2, 3×3) beats the direct kernel (see
 /// `pack_winograd`).
-const MIN_AVX2_CIN: usize = 256;
+const MIN_AVX2_CIN: usize = 128;
 
 /// Tiles per block on this CPU.
 fn block_tiles() -> usize {
@@ -130,12 +130,12 @@ pub fn available() -> bool {
 }
 
 /// Whether a 3×3/1 conv of `cin` input channels runs as F(2×2, 3×3) on this CPU: always with
-/// AVX-512; with AVX2 from 256 channels on. There the transforms cost more per product (twice
+/// AVX-512; with AVX2 from 128 channels on. There the transforms cost more per product (twice
 /// the instructions per 16 channels, a quarter of the registers): at 64 channels the direct
-/// kernel was faster (`examples/conv_layers`, AMD EPYC Zen 3: 64 → 64 on 224² 33.7 ms direct
-/// against 43.0 as F(2×2, 3×3)), and the `gemm` crate's path faster still (log entry 91); at
-/// 128 the `gemm` path was 3–13 % faster (640×512: 9.1 against 10.0 ms; 224²: 21.3 / 22.5);
-/// at 256 and 512, F(2×2, 3×3) 20–30 % faster than either (log entries 89, 91).
+/// kernel was faster (224²: 33.7 ms direct against 43.0, log entry 89; not measured again
+/// since entry 92 made both faster). At 128 and up F(2×2, 3×3) took about half the direct
+/// kernel's time (640×512, `examples/conv_layers`: 5.1 / 10.2 ms at 128, 4.6 / 8.4 at 256,
+/// 6.3 / 11.4 at 512; entry 92).
 pub fn chosen_for(cin: usize) -> bool {
     available() && (simd_level() == SimdLevel::Avx512 || cin >= MIN_AVX2_CIN)
 }
@@ -252,17 +252,8 @@ impl Job<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn run_avx512(&self, br: std::ops::Range<usize>, pr: std::ops::Range<usize>, tiles: usize, v: &mut [f32]) {
-        for block in br {
-            let t0 = block * BLOCK_TILES;
-            let n = BLOCK_TILES.min(tiles - t0);
-            // SAFETY: this function's contract.
-            unsafe {
-                self.transform_input::<std::arch::x86_64::__m512>(t0, n, BLOCK_TILES, v);
-                for pair in pr.clone() {
-                    self.products_and_output_avx512(t0, n, pair, v);
-                }
-            }
-        }
+        // SAFETY: this function's contract.
+        unsafe { self.run_blocks::<std::arch::x86_64::__m512>(BLOCK_TILES, br, pr, tiles, v, |t0, n, pair, v| self.products_and_output_avx512(t0, n, pair, v)) }
     }
 
     /// Blocks `br` (of `tiles` in all) for output-channel pairs `pr`, AVX2.
@@ -272,15 +263,27 @@ impl Job<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn run_avx2(&self, br: std::ops::Range<usize>, pr: std::ops::Range<usize>, tiles: usize, v: &mut [f32]) {
-        for block in br {
-            let t0 = block * BLOCK_TILES_AVX2;
-            let n = BLOCK_TILES_AVX2.min(tiles - t0);
-            // SAFETY: this function's contract.
-            unsafe {
-                self.transform_input::<Ymm2>(t0, n, BLOCK_TILES_AVX2, v);
-                for pair in pr.clone() {
-                    self.products_and_output_avx2(t0, n, pair, v);
-                }
+        // SAFETY: this function's contract.
+        unsafe { self.run_blocks::<Ymm2>(BLOCK_TILES_AVX2, br, pr, tiles, v, |t0, n, pair, v| self.products_and_output_avx2(t0, n, pair, v)) }
+    }
+
+    /// Blocks `br` of `block` tiles each: the input transform in lanes `L`, then `products(t0,
+    /// n, pair, v)` for every pair of `pr`; inlined into the `run_*` caller that has `L`'s
+    /// instruction set.
+    ///
+    /// # Safety
+    /// As the `run_*` callers'.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn run_blocks<L: Lanes16>(&self, block: usize, br: std::ops::Range<usize>, pr: std::ops::Range<usize>, tiles: usize, v: &mut [f32], products: impl Fn(usize, usize, usize, &[f32])) {
+        for b in br {
+            let t0 = b * block;
+            let n = block.min(tiles - t0);
+            // SAFETY: the caller's contract.
+            unsafe { self.transform_input::<L>(t0, n, block, v) };
+            for pair in pr.clone() {
+                products(t0, n, pair, v);
             }
         }
     }
@@ -316,12 +319,21 @@ impl Job<'_> {
                 // SAFETY: the 4×4 input pixels of this tile are inside the padded map; `v`'s
                 // bounds (above); `L`'s instruction set (the caller's).
                 unsafe {
-                    let d: [[L; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| L::load(src.add(o + i * row + j * col + c))));
+                    // Loops, not `array::from_fn`: its closures do not take the caller's target
+                    // features, and with AVX2's doubled operations LLVM left some of them out of
+                    // line, every lane operation a call (seen in the disassembly).
+                    let mut d = [[L::zero(); 4]; 4];
+                    for (i, d_i) in d.iter_mut().enumerate() {
+                        for (j, d_ij) in d_i.iter_mut().enumerate() {
+                            *d_ij = L::load(src.add(o + i * row + j * col + c));
+                        }
+                    }
                     // t = Bᵀ·d (over rows), then V = t·B (over columns).
-                    let t: [[L; 4]; 4] = std::array::from_fn(|j| {
+                    let mut t = [[L::zero(); 4]; 4];
+                    for (j, t_j) in t.iter_mut().enumerate() {
                         let (d0, d1, d2, d3) = (d[0][j], d[1][j], d[2][j], d[3][j]);
-                        [L::sub(d0, d2), L::add(d1, d2), L::sub(d2, d1), L::sub(d1, d3)]
-                    });
+                        *t_j = [L::sub(d0, d2), L::add(d1, d2), L::sub(d2, d1), L::sub(d1, d3)];
+                    }
                     // Column `i` of all four rows of `t`, and `i` places the stores: an index
                     // loop, as in the rest of this hot transform.
                     #[allow(clippy::needless_range_loop)]
@@ -414,11 +426,19 @@ impl Job<'_> {
                 // SAFETY: `L`'s instruction set; the bias has `cout` values.
                 unsafe {
                     // s = Aᵀ·M (over rows i), then Y = s·A (over columns j).
-                    let s: [[L; 4]; 2] = [
-                        std::array::from_fn(|j| L::add(L::add(mv(0, j), mv(1, j)), mv(2, j))),
-                        std::array::from_fn(|j| L::sub(L::sub(mv(1, j), mv(2, j)), mv(3, j))),
-                    ];
-                    let bias = self.bias.map(|b| L::load(b[ch..].as_ptr()));
+                    // Loops rather than `array::from_fn` / `Option::map` closures, as in
+                    // `transform_input`.
+                    let mut s = [[L::zero(); 4]; 2];
+                    #[allow(clippy::needless_range_loop)]
+                    for j in 0..4 {
+                        s[0][j] = L::add(L::add(mv(0, j), mv(1, j)), mv(2, j));
+                        s[1][j] = L::sub(L::sub(mv(1, j), mv(2, j)), mv(3, j));
+                    }
+                    #[allow(clippy::manual_map)]
+                    let bias = match self.bias {
+                        Some(b) => Some(L::load(b[ch..].as_ptr())),
+                        None => None,
+                    };
                     for (i, s_i) in s.iter().enumerate() {
                         let y = [L::add(L::add(s_i[0], s_i[1]), s_i[2]), L::sub(L::sub(s_i[1], s_i[2]), s_i[3])];
                         for (j, mut y) in y.into_iter().enumerate() {
