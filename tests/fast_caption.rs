@@ -295,45 +295,52 @@ fn fast_log_softmax_matches_candle() {
     assert!(max_abs_diff_slices(&x, &want) <= 1e-5);
 }
 
-/// A decoder wide enough that its products split over two threads (the paper's 512 widths):
-/// the search gives the same tokens and scores, to the bit, on one thread and on two (where
-/// the second thread shares every large product through `fast::team`), in f32 and with the
-/// f16 decoder weights; in f32 the candle path's answer.
+/// Decoders whose products split over two threads: the paper's 512 widths on every CPU, and
+/// with AVX2 the default model's 256 too (`small_gemm::PARALLEL_MIN_WEIGHTS_AVX2`). The search
+/// gives the same tokens and scores, to the bit, on one thread and on two (where the second
+/// thread shares every split product through `fast::team`, or, for two samples of the
+/// 256-wide decoder on AVX2, runs the second sample's search), in f32 and with the f16 decoder
+/// weights; in f32 the candle path's answer.
 #[test]
 fn a_split_decoder_gives_the_same_bits_on_one_and_two_threads() {
-    let (base, _) = load_caption("tests/fixtures/tiny_frame/native");
-    let mut cfg = base.clone();
-    cfg.caption.d_model = 512;
-    cfg.caption.d_ff = 512;
-    cfg.caption.encoder_layers = 1;
-    cfg.caption.decoder_layers = 1;
-    cfg.caption.max_steps = 8;
     const { assert!(512 * 512 >= surgscene::model::caption::fast::small_gemm::PARALLEL_MIN_WEIGHTS, "the products must be large enough to split") };
-    let (_mtl, varmap) = surgscene::model::init::init_model(cfg.clone(), 9, None, &Device::Cpu).unwrap();
-    let tensors: HashMap<String, Tensor> = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
-    let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
-    let model = CaptionModel::new(&cfg.caption, cfg.feature_dim(), cfg.vocab.len(), vb.pp("caption")).unwrap();
-    let (candle, mut fast) = both(&model);
-    let mut rng = ChaCha8Rng::seed_from_u64(77);
-    let (regions, d_in) = (cfg.caption.regions, cfg.feature_dim());
-    let feats = Tensor::cat(&(0..2).map(|i| random_features(2 + i, regions, d_in, 2.0, &mut rng)).collect::<Vec<_>>(), 0).unwrap();
-    for half in [false, true] {
-        fast.set_half_decoder_weights(half).unwrap();
-        let (enc, mask) = fast.encode(&feats, &[2, 3], false).unwrap();
-        let search = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| fast.beam_search(&enc, &mask, cfg.caption.beam_size, cfg.caption.max_steps, cfg.bos_idx(), cfg.eos_idx()).unwrap())
-        };
-        let one = search(1);
-        for _ in 0..3 {
-            assert_eq!(search(2), one, "f16 weights: {half}");
-        }
-        if !half {
-            // And right, not only repeatable: the candle path's tokens, scores within TOL.
-            let want = candle.beam_search(&enc, &mask, cfg.caption.beam_size, cfg.caption.max_steps, cfg.bos_idx(), cfg.eos_idx()).unwrap();
-            for ((wt, ws), (gt, gs)) in want.iter().zip(&one) {
-                assert_eq!(wt, gt);
-                assert!((ws - gs).abs() <= TOL, "scores {ws} vs {gs}");
+    const { assert!(256 * 256 >= surgscene::model::caption::fast::small_gemm::PARALLEL_MIN_WEIGHTS_AVX2, "with AVX2 they split at 256") };
+    let (base, _) = load_caption("tests/fixtures/tiny_frame/native");
+    for (width, samples) in [(512, 2), (256, 1), (256, 2)] {
+        let mut cfg = base.clone();
+        cfg.caption.d_model = width;
+        cfg.caption.d_ff = width;
+        cfg.caption.encoder_layers = 1;
+        cfg.caption.decoder_layers = 1;
+        cfg.caption.max_steps = 8;
+        let (_mtl, varmap) = surgscene::model::init::init_model(cfg.clone(), 9, None, &Device::Cpu).unwrap();
+        let tensors: HashMap<String, Tensor> = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+        let model = CaptionModel::new(&cfg.caption, cfg.feature_dim(), cfg.vocab.len(), vb.pp("caption")).unwrap();
+        let (candle, mut fast) = both(&model);
+        let mut rng = ChaCha8Rng::seed_from_u64(77);
+        let (regions, d_in) = (cfg.caption.regions, cfg.feature_dim());
+        let feats = Tensor::cat(&(0..samples).map(|i| random_features(2 + i, regions, d_in, 2.0, &mut rng)).collect::<Vec<_>>(), 0).unwrap();
+        let counts: Vec<usize> = (0..samples).map(|i| 2 + i).collect();
+        for half in [false, true] {
+            fast.set_half_decoder_weights(half).unwrap();
+            let (enc, mask) = fast.encode(&feats, &counts, false).unwrap();
+            let search = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                pool.install(|| fast.beam_search(&enc, &mask, cfg.caption.beam_size, cfg.caption.max_steps, cfg.bos_idx(), cfg.eos_idx()).unwrap())
+            };
+            let one = search(1);
+            assert_eq!(one.len(), samples);
+            for _ in 0..3 {
+                assert_eq!(search(2), one, "width {width}, {samples} samples, f16 weights: {half}");
+            }
+            if !half {
+                // And right, not only repeatable: the candle path's tokens, scores within TOL.
+                let want = candle.beam_search(&enc, &mask, cfg.caption.beam_size, cfg.caption.max_steps, cfg.bos_idx(), cfg.eos_idx()).unwrap();
+                for ((wt, ws), (gt, gs)) in want.iter().zip(&one) {
+                    assert_eq!(wt, gt, "width {width}, {samples} samples");
+                    assert!((ws - gs).abs() <= TOL, "width {width}: scores {ws} vs {gs}");
+                }
             }
         }
     }

@@ -225,9 +225,9 @@ fn conv_matches_candle_conv2d_with_fused_epilogue() {
 /// F(2×2, 3×3) (`conv_winograd`) against candle's conv2d and against the direct kernel on the
 /// same operands, every epilogue: within 1e-5 of the largest value of the direct kernel's
 /// output (only the order of the sums differs), 1e-4 of candle's. Blocks of 14 tiles (12 with
-/// AVX2) that end mid-image and past the last tile, batches, 16 to 512 input channels (from 128
-/// with AVX2, `conv_winograd::chosen_for`), ranges of one pair of output tiles (256 channels of
-/// 512 inputs); odd maps stay on the direct kernel.
+/// AVX2) that end mid-image and past the last tile, batches, 16 to 512 input channels
+/// (`conv_winograd::chosen_for`), ranges of one pair of output tiles (256 channels of 512
+/// inputs); odd maps stay on the direct kernel.
 #[test]
 fn winograd_conv_matches_the_direct_kernel_and_candle() {
     let cases = [
@@ -236,8 +236,8 @@ fn winograd_conv_matches_the_direct_kernel_and_candle() {
         Case { batch: 3, cin: 32, cout: 96, h: 8, w: 6, k: 3, stride: 1, pad: 1 },
         Case { batch: 1, cin: 128, cout: 128, h: 28, w: 28, k: 3, stride: 1, pad: 1 },
         Case { batch: 2, cin: 512, cout: 256, h: 4, w: 6, k: 3, stride: 1, pad: 1 },
-        // With AVX2 (from 128 input channels): 10 tiles, one block of 12 whose second 6-tile
-        // unit runs partly past the last tile; 30 tiles, three blocks, the last one partial.
+        // Blocks of 12 tiles (AVX2): 10 tiles, one block of 12 whose second 6-tile unit runs
+        // partly past the last tile; 30 tiles, three blocks, the last one partial.
         Case { batch: 1, cin: 256, cout: 32, h: 2, w: 20, k: 3, stride: 1, pad: 1 },
         Case { batch: 1, cin: 256, cout: 64, h: 10, w: 12, k: 3, stride: 1, pad: 1 },
         // Odd sizes: the direct kernel.
@@ -387,8 +387,8 @@ fn frame(w: u32, h: u32) -> image::RgbImage {
 fn fast_extractor_matches_candle_for_both_variants() {
     let vocab: Vec<String> = surgscene::labels::PAPER_VOCAB.iter().map(|s| s.to_string()).collect();
     // Base width 8 (tiny) keeps layer1 on the im2col path; 16 puts every 3×3/1 conv on the
-    // implicit one; 64 gives layer 3 256 input channels, past the 128 from which AVX2 CPUs run
-    // F(2×2, 3×3) (`conv_winograd::chosen_for`).
+    // implicit one; 64 gives layer 3 256 input channels. Both run layer 3 as F(2×2, 3×3)
+    // (`conv_winograd::chosen_for`).
     for (variant, base) in [(Variant::Crop, 8), (Variant::Frame, 8), (Variant::Crop, 16), (Variant::Frame, 16), (Variant::Crop, 64)] {
         let mut cfg = ModelConfig::tiny(variant, vocab.clone());
         cfg.extractor.base_width = base;

@@ -59,9 +59,6 @@ const BLOCK_TILES: usize = 14;
 const BLOCK_TILES_AVX2: usize = 12;
 /// Tiles per AVX2 product unit.
 const AVX2_UNIT: usize = 6;
-/// With AVX2, input channels from which F(2×2, 3×3) beats the direct kernel (see
-/// `pack_winograd`).
-const MIN_AVX2_CIN: usize = 128;
 
 /// Tiles per block on this CPU.
 fn block_tiles() -> usize {
@@ -129,15 +126,17 @@ pub fn available() -> bool {
     super::conv_direct::available()
 }
 
-/// Whether a 3×3/1 conv of `cin` input channels runs as F(2×2, 3×3) on this CPU: always with
-/// AVX-512; with AVX2 from 128 channels on. There the transforms cost more per product (twice
-/// the instructions per 16 channels, a quarter of the registers): at 64 channels the direct
-/// kernel was faster (224²: 33.7 ms direct against 43.0, log entry 89; not measured again
-/// since entry 92 made both faster). At 128 and up F(2×2, 3×3) took about half the direct
-/// kernel's time (640×512, `examples/conv_layers`: 5.1 / 10.2 ms at 128, 4.6 / 8.4 at 256,
-/// 6.3 / 11.4 at 512; entry 92).
-pub fn chosen_for(cin: usize) -> bool {
-    available() && (simd_level() == SimdLevel::Avx512 || cin >= MIN_AVX2_CIN)
+/// Whether a 3×3/1 conv of `cin` input channels runs as F(2×2, 3×3) on this CPU: wherever
+/// the kernel is available, with AVX-512 and with AVX2, at every width it takes (`cin` is
+/// kept for the day a width needs the direct kernel again). With AVX2 the transforms cost more
+/// per product than with AVX-512 (twice the instructions per 16 channels, a quarter of the
+/// registers), and before entry 92 the direct kernel won at 64 channels. Since then
+/// F(2×2, 3×3) takes about half the direct kernel's time at every width (AMD EPYC Zen 3,
+/// `examples/conv_layers`, min of 5 or 7, log entry 93): 224² at 64 channels 11.0 / 19.4 ms,
+/// 640×512 at 128 / 256 / 512 channels 5.1 / 10.2, 4.6 / 8.4, 6.3 / 11.4, and 1280×1024 at
+/// base width 16, 32 channels, 1.24 / 1.97.
+pub fn chosen_for(_cin: usize) -> bool {
+    available()
 }
 
 impl ConvWeights {

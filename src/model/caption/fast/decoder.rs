@@ -11,6 +11,7 @@
 use candle_core::{bail, DType, Result, Tensor};
 
 use super::attention::attend_row;
+use super::small_gemm::PARALLEL_MIN_WEIGHTS;
 use super::team::PanelTeam;
 use super::ops::{add_gated, relu_in_place, values, zero_rows, Dense, Norm};
 use crate::model::caption::decoder::{DecoderLayer, MeshedDecoder, PAD};
@@ -64,8 +65,12 @@ pub struct FastDecoder {
     heads: usize,
     levels: usize,
     max_len: usize,
-    /// Some product of a beam step splits over two threads (`small_gemm`); fixed by the shapes.
+    /// Some product of a beam step splits over two threads (`small_gemm`); fixed by the shapes
+    /// and the CPU.
     splits: bool,
+    /// Some product of a beam step has a weight of [`PARALLEL_MIN_WEIGHTS`] values or more (the
+    /// paper widths), large enough to split on any CPU.
+    large: bool,
 }
 
 /// Running state of incremental decoding (the fast counterpart of `DecoderState`).
@@ -120,9 +125,11 @@ impl FastDecoder {
             levels: dec.levels,
             max_len: dec.max_len,
             splits: false,
+            large: false,
         };
         let splits = d.packed_layers_mut().any(|l| l.splits());
-        d.splits = splits;
+        let large = d.packed_layers_mut().any(|l| l.k() * l.n() >= PARALLEL_MIN_WEIGHTS);
+        (d.splits, d.large) = (splits, large);
         Ok(d)
     }
 
@@ -151,6 +158,12 @@ impl FastDecoder {
     /// then is the search worth running on a rayon worker, where those joins are cheap.
     pub fn splits(&self) -> bool {
         self.splits
+    }
+
+    /// Whether some product of a beam step is large enough to split on any CPU (the paper
+    /// widths; with AVX2 smaller ones split too, `small_gemm::PARALLEL_MIN_WEIGHTS_AVX2`).
+    pub fn has_large_products(&self) -> bool {
+        self.large
     }
 
     /// Every product of a beam step: the packed layers and the vocabulary projection.

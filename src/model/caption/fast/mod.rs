@@ -62,15 +62,21 @@ impl FastCaption {
             beam::search(&mut FastStepper { decoder: &self.decoder, state, team }, v, beam_size, max_steps, bos, eos)
         };
         let samples = enc.dim(0)?;
-        // When the large products split over the pool's two threads (the paper widths), the
-        // search runs on a rayon worker with the other one spinning beside it (`team`): a
-        // `rayon::join` per product paid a thread wake-up each time. Otherwise several samples
-        // (a server batch) make two searches, one per thread — samples never interact, so each
-        // keeps its answer — and one sample runs on the caller's thread.
-        if self.decoder.splits() {
+        let two_threads = rayon::current_num_threads() >= 2;
+        // Where the products split over the pool's two threads (`small_gemm`: the paper widths,
+        // and with AVX2 every product of two panels or more), the search runs on a rayon
+        // worker with the other one spinning beside it (`team`): a `rayon::join` per product
+        // paid a thread wake-up each time. Several samples (a server batch) of a decoder
+        // without large products make two searches instead, one per thread, which shares the
+        // attention and the beam bookkeeping too (with AVX2, 4 streams × 15 fps: 54–56 frames/s
+        // against 46–53 in lockstep, log entry 93); samples never interact, so each keeps its
+        // answer. The paper widths' large products keep the lockstep for batches (each weight
+        // streamed once for every sample's rows). One sample otherwise runs on the caller's
+        // thread.
+        if self.decoder.splits() && (samples < 2 || !two_threads || self.decoder.has_large_products()) {
             return in_pool(|| PanelTeam::run(|team| search(0, samples, Some(team))));
         }
-        if samples < 2 || rayon::current_num_threads() < 2 {
+        if samples < 2 || !two_threads {
             return search(0, samples, None);
         }
         let half = samples / 2;

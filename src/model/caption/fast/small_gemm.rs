@@ -33,11 +33,27 @@ pub struct PackedWeight {
     n: usize,
 }
 
-/// Weights of at least this many values (1 MiB in f32) are split over two threads. Measured
-/// (docs/PERFORMANCE.md, log entry 17): the default model's products (≤ 256 × 768) run faster
-/// on one thread — a `rayon::join` per product costs more than half a 0.2–0.8 MB weight takes
-/// to stream — while the paper widths' (512 × 512 and up) gain 1.4–2× from two.
+/// With AVX-512, weights of at least this many values (1 MiB in f32) are split over two
+/// threads. Measured on Sapphire Rapids (docs/PERFORMANCE.md, log entries 17 and 33): the
+/// default model's products (≤ 256 × 768) gained nothing from two threads, even in lockstep
+/// (`team`), while the paper widths' (512 × 512 and up) gain 1.4–2×.
 pub const PARALLEL_MIN_WEIGHTS: usize = 1 << 18;
+/// With AVX2 the threshold is 32 Ki values (128 KiB in f32). Half the lanes per instruction
+/// make each product twice the instructions, so the split's 1–3 µs is a small share even of
+/// the default model's 256 × 256 products: in lockstep they cut its beam search from 14.3 to
+/// 8.9–10.4 ms p50 (AMD EPYC Zen 3, log entry 93). Below 32 Ki values (5 rows: ≈ 3–5 µs of
+/// arithmetic) the split would cost what it saves.
+pub const PARALLEL_MIN_WEIGHTS_AVX2: usize = 1 << 15;
+
+/// The split threshold of this CPU's kernel.
+fn parallel_min_weights() -> usize {
+    use crate::model::kernels::simd::{simd_level, SimdLevel};
+    if simd_level() == SimdLevel::Avx512 {
+        PARALLEL_MIN_WEIGHTS
+    } else {
+        PARALLEL_MIN_WEIGHTS_AVX2
+    }
+}
 
 /// Largest finite f16 value: a weight beyond it cannot be stored in half precision.
 const F16_MAX: f32 = 65504.0;
@@ -70,7 +86,7 @@ impl PackedWeight {
 
     /// Whether [`Self::forward`] splits this weight over two threads (when the pool has them).
     pub fn splits(&self) -> bool {
-        self.k * self.n >= PARALLEL_MIN_WEIGHTS && self.n.div_ceil(PANEL) >= 2
+        self.k * self.n >= parallel_min_weights() && self.n.div_ceil(PANEL) >= 2
     }
 
     /// Back to the f32 panels (kept all along, so this is exact).
@@ -95,9 +111,9 @@ impl PackedWeight {
     }
 
     /// `out[m, n] = x[m, k] W + bias` (bias `[n]` or none). Only call when [`Self::available`].
-    /// A weight of at least [`PARALLEL_MIN_WEIGHTS`] values, with several rayon threads, is
-    /// split in two halves of its panels, one per thread (each streams half the weight); a
-    /// smaller one runs on the calling thread. Call it from inside the pool: a join from
+    /// A weight of at least [`PARALLEL_MIN_WEIGHTS`] values ([`PARALLEL_MIN_WEIGHTS_AVX2`] with
+    /// AVX2), with several rayon threads, is split in two halves of its panels, one per thread
+    /// (each streams half the weight); a smaller one runs on the calling thread. Call it from inside the pool: a join from
     /// outside costs a thread hand-off each time (the beam search uses [`Self::forward_in`]
     /// with a team instead).
     pub fn forward(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32]) {

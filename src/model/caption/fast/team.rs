@@ -7,8 +7,9 @@
 //! joins the search once and spins beside it: the leader posts each product as numbered parts
 //! (halves of the weight's 64-column panels), both threads claim parts from one atomic
 //! counter, and the leader goes on when every part is done. Which thread computes a part does
-//! not change its arithmetic, so the results are the same bits as on one thread. (The default
-//! model's small products gain nothing from it, log entry 33, and do not split.)
+//! not change its arithmetic, so the results are the same bits as on one thread. (With
+//! AVX-512 the default model's small products gain nothing from it, log entry 33, and do not
+//! split; with AVX2 they do, entry 93: `small_gemm::PARALLEL_MIN_WEIGHTS_AVX2`.)
 //!
 //! The helper is never waited for: if it has not arrived, or is descheduled, the leader claims
 //! every part itself. It only delays the leader by the one part it is computing.
