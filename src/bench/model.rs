@@ -185,7 +185,7 @@ pub fn apply_dtype(model: &mut MtlModel, dtype: BenchDtype) -> anyhow::Result<()
         // bf16 products on AMX with f32 accumulation in the extractor's convolutions, f16
         // decoder weights in the beam search (`MtlModel::set_precision`). An error (not a
         // silent f32 run) where AMX is missing.
-        BenchDtype::Bf16 => model.set_precision(Precision::Bf16).map_err(|e| anyhow::anyhow!("--dtype bf16: {e}")),
+        BenchDtype::Bf16 => model.set_precision(Precision::Bf16).map_err(|e| anyhow::anyhow!("--dtype bf16: {}", crate::model::error::without_backtrace(e))),
         BenchDtype::F16 => anyhow::bail!("--dtype f16: no model-wide f16 mode (the reduced precision is --dtype bf16: AMX bf16 convolutions with f16 caption-decoder weights); use --dtype bf16 or f32"),
     }
 }

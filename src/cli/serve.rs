@@ -165,7 +165,7 @@ pub fn load_model(dir: &Path, precision: PrecisionArg, device: &str) -> anyhow::
     let device = crate::model::device::open(device)?;
     let mut model = crate::model::mtl::MtlModel::load(dir, &device)?;
     if precision != PrecisionArg::F32 {
-        match model.set_precision(crate::model::extractor::Precision::Bf16) {
+        match model.set_precision(crate::model::extractor::Precision::Bf16).map_err(crate::model::error::without_backtrace) {
             Ok(()) => {}
             Err(e) if precision == PrecisionArg::Bf16 => eprintln!("warning: --precision bf16 unavailable, serving in f32: {e}"),
             Err(e) => tracing::info!("precision auto: f32 ({e})"),

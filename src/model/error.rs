@@ -46,8 +46,48 @@ impl InputError {
 pub enum ModelError {
     #[error(transparent)]
     Input(#[from] InputError),
+    /// Without candle's backtrace ([`without_backtrace`]): this text goes to logs and clients.
     #[error("tensor error: {0}")]
-    Tensor(#[from] candle_core::Error),
+    Tensor(candle_core::Error),
     #[error("{0}")]
     Other(String),
+}
+
+impl From<candle_core::Error> for ModelError {
+    fn from(e: candle_core::Error) -> Self {
+        ModelError::Tensor(without_backtrace(e))
+    }
+}
+
+/// `e` without the backtraces candle attaches to every error it makes while `RUST_BACKTRACE`
+/// is set. Its text (`{inner}\n{backtrace}`) would put dozens of stack frames into a log line
+/// or a client's JSON answer, and resolving them reads the binary's debug info: an expected
+/// failure such as "no AMX on this CPU" at `serve` start-up grew the process by ≈ 130 MiB of
+/// heap that way. Context and paths are kept.
+pub fn without_backtrace(e: candle_core::Error) -> candle_core::Error {
+    use candle_core::Error as E;
+    match e {
+        E::WithBacktrace { inner, .. } => without_backtrace(*inner),
+        E::WithPath { inner, path } => E::WithPath { inner: Box::new(without_backtrace(*inner)), path },
+        E::Context { inner, context } => E::Context { inner: Box::new(without_backtrace(*inner)), context },
+        other => other,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_backtrace(e: candle_core::Error) -> candle_core::Error {
+        candle_core::Error::WithBacktrace { inner: Box::new(e), backtrace: Box::new(std::backtrace::Backtrace::force_capture()) }
+    }
+
+    #[test]
+    fn model_errors_carry_no_backtrace_at_any_depth() {
+        let leaf = with_backtrace(candle_core::Error::Msg("bf16 convolution needs AMX".into()));
+        let e = with_backtrace(leaf.context("loading the extractor")).with_path("weights/model.safetensors");
+        assert!(e.to_string().lines().count() > 4, "the test's error has a backtrace to strip: {e}");
+        let text = ModelError::from(e).to_string();
+        assert_eq!(text, "tensor error: path: \"weights/model.safetensors\" loading the extractor\nbf16 convolution needs AMX");
+    }
 }
