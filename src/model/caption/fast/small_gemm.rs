@@ -113,9 +113,9 @@ impl PackedWeight {
     /// `out[m, n] = x[m, k] W + bias` (bias `[n]` or none). Only call when [`Self::available`].
     /// A weight of at least [`PARALLEL_MIN_WEIGHTS`] values ([`PARALLEL_MIN_WEIGHTS_AVX2`] with
     /// AVX2), with several rayon threads, is split in two halves of its panels, one per thread
-    /// (each streams half the weight); a smaller one runs on the calling thread. Call it from inside the pool: a join from
-    /// outside costs a thread hand-off each time (the beam search uses [`Self::forward_in`]
-    /// with a team instead).
+    /// (each streams half the weight); a smaller one runs on the calling thread. Call it from
+    /// inside the pool: a join from outside costs a thread hand-off each time (the beam search
+    /// uses [`Self::forward_in`] with a team instead).
     pub fn forward(&self, x: &[f32], m: usize, bias: Option<&[f32]>, out: &mut [f32]) {
         self.forward_in(x, m, bias, out, None)
     }
