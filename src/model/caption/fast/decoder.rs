@@ -11,7 +11,6 @@
 use candle_core::{bail, DType, Result, Tensor};
 
 use super::attention::attend_row;
-use super::small_gemm::PARALLEL_MIN_WEIGHTS;
 use super::team::PanelTeam;
 use super::ops::{add_gated, relu_in_place, values, zero_rows, Dense, Norm};
 use crate::model::caption::decoder::{DecoderLayer, MeshedDecoder, PAD};
@@ -68,8 +67,8 @@ pub struct FastDecoder {
     /// Some product of a beam step splits over two threads (`small_gemm`); fixed by the shapes
     /// and the CPU.
     splits: bool,
-    /// Some product of a beam step has a weight of [`PARALLEL_MIN_WEIGHTS`] values or more (the
-    /// paper widths), large enough to split on any CPU.
+    /// Some product of a beam step is large enough to split on any CPU (the paper widths,
+    /// `small_gemm::PARALLEL_MIN_WEIGHTS`).
     large: bool,
 }
 
@@ -128,7 +127,7 @@ impl FastDecoder {
             large: false,
         };
         let splits = d.packed_layers_mut().any(|l| l.splits());
-        let large = d.packed_layers_mut().any(|l| l.k() * l.n() >= PARALLEL_MIN_WEIGHTS);
+        let large = d.packed_layers_mut().any(|l| l.splits_on_any_cpu());
         (d.splits, d.large) = (splits, large);
         Ok(d)
     }

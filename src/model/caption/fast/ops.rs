@@ -96,6 +96,11 @@ impl Dense {
         self.packed.as_ref().is_some_and(PackedWeight::splits)
     }
 
+    /// Whether it would split with any CPU's kernel (`PackedWeight::splits_on_any_cpu`).
+    pub fn splits_on_any_cpu(&self) -> bool {
+        self.packed.as_ref().is_some_and(PackedWeight::splits_on_any_cpu)
+    }
+
     pub fn n(&self) -> usize {
         self.n
     }

@@ -86,7 +86,17 @@ impl PackedWeight {
 
     /// Whether [`Self::forward`] splits this weight over two threads (when the pool has them).
     pub fn splits(&self) -> bool {
-        self.k * self.n >= parallel_min_weights() && self.n.div_ceil(PANEL) >= 2
+        self.splits_from(parallel_min_weights())
+    }
+
+    /// Whether this weight would split with any CPU's kernel ([`PARALLEL_MIN_WEIGHTS`], the
+    /// higher threshold): the paper widths' products.
+    pub fn splits_on_any_cpu(&self) -> bool {
+        self.splits_from(PARALLEL_MIN_WEIGHTS)
+    }
+
+    fn splits_from(&self, min_weights: usize) -> bool {
+        self.k * self.n >= min_weights && self.n.div_ceil(PANEL) >= 2
     }
 
     /// Back to the f32 panels (kept all along, so this is exact).
